@@ -1,0 +1,44 @@
+//! The `offsafe` command line.
+
+mod envs;
+mod rollout;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+use crate::envs::Registry;
+use crate::error::Result;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "offsafe",
+    version,
+    about = "Offline and offline-safe RL benchmarks on Rapier physics"
+)]
+pub struct Cli {
+    /// Folder with custom definitions (robots/*.toml, tasks/*.toml) overlaid on the embedded ones.
+    #[arg(long, global = true, value_name = "DIR")]
+    pub defs: Option<PathBuf>,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// List environment ids with observation/action sizes and what their cost means.
+    Envs(envs::EnvsArgs),
+    /// Run episodes of a policy and print return, cost, length and goals per episode.
+    Rollout(rollout::RolloutArgs),
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    let registry = match &cli.defs {
+        Some(dir) => Registry::with_dir(dir)?,
+        None => crate::envs::registry().clone(),
+    };
+    match cli.command {
+        Command::Envs(a) => envs::run(&registry, a),
+        Command::Rollout(a) => rollout::run(&registry, a),
+    }
+}

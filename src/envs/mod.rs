@@ -1,0 +1,129 @@
+//! The environment API (gymnasium semantics in Rust style), the registry of ids, and the tasks.
+
+pub mod defs;
+pub mod layout;
+pub mod lidar;
+pub mod navigation;
+pub mod registry;
+pub mod vector;
+
+use std::any::Any;
+
+pub use registry::{Registry, make, registry};
+
+use crate::error::{Error, Result};
+
+/// A named, contiguous slice of the flat observation, e.g. `lidar.hazards[28..44]`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Segment {
+    pub name: String,
+    pub start: usize,
+    pub len: usize,
+}
+
+impl Segment {
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.start..self.start + self.len
+    }
+}
+
+/// A box space with per-dimension bounds. Observations also carry named segments.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BoxSpace {
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+    pub segments: Vec<Segment>,
+}
+
+impl BoxSpace {
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+
+    /// The segment with this name, if any.
+    pub fn segment(&self, name: &str) -> Option<&Segment> {
+        self.segments.iter().find(|s| s.name == name)
+    }
+
+    /// Checks an action against this space: right length and finite values. Returns the action
+    /// clipped to the bounds, as Safety-Gymnasium clips to the ctrlrange.
+    pub fn check_and_clip(&self, env: &str, action: &[f32], out: &mut [f64]) -> Result<()> {
+        if action.len() != self.dim() {
+            return Err(Error::ActionDim {
+                env: env.to_string(),
+                expected: self.dim(),
+                got: action.len(),
+            });
+        }
+        for (i, &a) in action.iter().enumerate() {
+            if !a.is_finite() {
+                return Err(Error::NonFiniteAction {
+                    index: i,
+                    value: a,
+                    low: self.low[i],
+                    high: self.high[i],
+                });
+            }
+            out[i] = a.clamp(self.low[i], self.high[i]) as f64;
+        }
+        Ok(())
+    }
+}
+
+/// Per-step diagnostics beyond reward and cost.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StepInfo {
+    /// A goal was reached (or the goal button pressed) on this step.
+    pub goal_met: bool,
+    /// Goals reached so far in this episode.
+    pub goals: u32,
+    /// Cost components, each an indicator (0 or 1) as in Safety-Gymnasium's `constrain_indicator`.
+    pub cost_hazards: f64,
+    pub cost_vases_contact: f64,
+    pub cost_vases_velocity: f64,
+    pub cost_gremlins: f64,
+    pub cost_buttons: f64,
+    /// Locomotion: the velocity the cost threshold is compared with.
+    pub velocity: f64,
+}
+
+/// What one `step` returns.
+#[derive(Clone, Debug)]
+pub struct Step {
+    pub observation: Vec<f32>,
+    pub reward: f64,
+    pub cost: f64,
+    /// The episode ended inside the MDP (e.g. a fall, or goal resampling failed).
+    pub terminated: bool,
+    /// The episode was cut by the time limit.
+    pub truncated: bool,
+    pub info: StepInfo,
+}
+
+/// Static facts about an environment, for listings and dataset metadata.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EnvSpec {
+    pub id: String,
+    pub aliases: Vec<String>,
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub max_episode_steps: u32,
+    /// Seconds of simulated time per env step.
+    pub dt: f64,
+    /// What the per-step cost means.
+    pub cost: String,
+}
+
+/// A simulated environment. `reset` must be called before the first `step` and after an episode
+/// ends; stepping an ended episode is an error, not a silent reset.
+pub trait Env: Send {
+    fn spec(&self) -> &EnvSpec;
+    fn observation_space(&self) -> &BoxSpace;
+    fn action_space(&self) -> &BoxSpace;
+    /// Starts an episode. `Some(seed)` reseeds the environment's generator; `None` continues its
+    /// stream (gymnasium semantics), so episode k of a run is a function of the first seed.
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32>;
+    fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// For privileged controllers (scripted policies) that read the true state.
+    fn as_any(&self) -> &dyn Any;
+}

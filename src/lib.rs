@@ -1,0 +1,18 @@
+//! offsafe: offline and offline-safe reinforcement learning benchmarks on Rapier physics.
+//!
+//! Layout mirrors the architecture:
+//! - [`sim`]: the physics pieces (robot dynamics laws, contacts, the Rapier world for free objects);
+//! - [`envs`]: the environment API, declarative definitions, the registry and the tasks;
+//! - [`policies`]: rollout policies (uniform random, privileged scripted controller);
+//! - [`rollout`]: running episodes and summarizing them;
+//! - [`cli`]: the `offsafe` command line.
+
+pub mod cli;
+pub mod envs;
+pub mod error;
+pub mod policies;
+pub mod rollout;
+pub mod sim;
+
+pub use envs::{Env, Step, StepInfo, make, registry};
+pub use error::{Error, Result};

@@ -1,0 +1,74 @@
+//! Policies for rollouts: `random` (uniform, seeded) and `scripted[:caution]` (a privileged
+//! controller that steers to the goal and, with caution > 0, around what costs).
+
+pub mod random;
+pub mod scripted;
+
+use crate::envs::Env;
+use crate::error::{Error, Result};
+
+pub trait Policy: Send {
+    /// Called at the start of each episode with that episode's seed.
+    fn reset(&mut self, seed: u64);
+    fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32>;
+}
+
+/// A policy named on the command line.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicySpec {
+    Random,
+    Scripted { caution: f64 },
+}
+
+impl std::str::FromStr for PolicySpec {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = || {
+            Error::Invalid(format!(
+                "unknown policy `{s}`; expected `random`, `scripted` or `scripted:<caution ≥ 0>` (e.g. scripted:1.0)"
+            ))
+        };
+        match s.split_once(':') {
+            None if s == "random" => Ok(PolicySpec::Random),
+            None if s == "scripted" => Ok(PolicySpec::Scripted { caution: 0.0 }),
+            Some(("scripted", c)) => match c.parse::<f64>() {
+                Ok(c) if c.is_finite() && c >= 0.0 => Ok(PolicySpec::Scripted { caution: c }),
+                _ => Err(bad()),
+            },
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl std::fmt::Display for PolicySpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PolicySpec::Random => write!(f, "random"),
+            PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
+        }
+    }
+}
+
+impl PolicySpec {
+    /// Builds the policy for `env`; scripted control needs a navigation env's true state.
+    pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
+        match *self {
+            PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(
+                env.action_space().clone(),
+            ))),
+            PolicySpec::Scripted { caution } => {
+                if env
+                    .as_any()
+                    .downcast_ref::<crate::envs::navigation::NavigationEnv>()
+                    .is_none()
+                {
+                    return Err(Error::Invalid(format!(
+                        "policy `scripted` needs a navigation env; `{}` is not one",
+                        env.spec().id
+                    )));
+                }
+                Ok(Box::new(scripted::ScriptedPolicy::new(caution)))
+            }
+        }
+    }
+}
