@@ -1,5 +1,6 @@
 //! The `offsafe` command line.
 
+mod compare;
 mod envs;
 mod rollout;
 
@@ -30,6 +31,8 @@ pub enum Command {
     Envs(envs::EnvsArgs),
     /// Run episodes of a policy and print return, cost, length and goals per episode.
     Rollout(rollout::RolloutArgs),
+    /// Evaluate several policies on several envs and print a table of return, cost and goals.
+    Compare(compare::CompareArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -40,5 +43,6 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Envs(a) => envs::run(&registry, a),
         Command::Rollout(a) => rollout::run(&registry, a),
+        Command::Compare(a) => compare::run(&registry, a),
     }
 }

@@ -21,29 +21,53 @@ fn draw(rng: &mut impl Rng, extents: [f64; 4], keepout: f64) -> Option<(f64, f64
     if lx > hx || ly > hy {
         return None;
     }
-    Some((
-        lx + (hx - lx) * rng.random::<f64>(),
-        ly + (hy - ly) * rng.random::<f64>(),
-    ))
+    let (u, v) = unit_pair(rng);
+    Some((lx + (hx - lx) * u, ly + (hy - ly) * v))
 }
 
+/// Two uniform numbers in [0, 1) from one 64-bit draw (a 2⁻³² grid: 0.7 nm over 3 m).
+/// Layout sampling makes thousands of draws per reset, so halving the generator calls matters.
+#[inline]
+fn unit_pair(rng: &mut impl Rng) -> (f64, f64) {
+    let bits = rng.next_u64();
+    const SCALE: f64 = 1.0 / 4_294_967_296.0;
+    (
+        (bits >> 32) as f64 * SCALE,
+        (bits & 0xffff_ffff) as f64 * SCALE,
+    )
+}
+
+/// Whether (x, y) clears every slot. Branch-free over the slots: with a dozen objects, testing
+/// all of them is cheaper than mispredicting an early exit.
+#[inline]
 fn clear_of(slots: &[Slot], x: f64, y: f64, keepout: f64) -> bool {
-    slots.iter().all(|s| {
+    slots.iter().fold(true, |ok, s| {
         let (dx, dy) = (s.x - x, s.y - y);
-        dx * dx + dy * dy >= (s.keepout + keepout) * (s.keepout + keepout)
+        let r = s.keepout + keepout;
+        ok & (dx * dx + dy * dy >= r * r)
     })
 }
 
 /// Places objects in order: each is drawn uniformly in the extents shrunk by its own keep-out and
 /// accepted when it clears every object already placed; 100 failed draws restart the layout.
 pub fn sample_layout(rng: &mut impl Rng, extents: [f64; 4], keepouts: &[f64]) -> Option<Vec<Slot>> {
+    // Per object: the lower corner and size of its shrunk extents.
+    let [x0, y0, x1, y1] = extents;
+    let boxes: Vec<(f64, f64, f64, f64, f64)> = keepouts
+        .iter()
+        .map(|&k| (x0 + k, y0 + k, (x1 - x0) - 2.0 * k, (y1 - y0) - 2.0 * k, k))
+        .collect();
+    if boxes.iter().any(|b| b.2 < 0.0 || b.3 < 0.0) {
+        return None;
+    }
     let mut slots = Vec::with_capacity(keepouts.len());
     'attempt: for _ in 0..LAYOUT_ATTEMPTS {
         slots.clear();
-        for &k in keepouts {
+        for &(lx, ly, wx, wy, k) in &boxes {
             let mut placed = false;
             for _ in 0..DRAWS_PER_OBJECT {
-                let (x, y) = draw(rng, extents, k)?;
+                let (u, v) = unit_pair(rng);
+                let (x, y) = (lx + wx * u, ly + wy * v);
                 if clear_of(&slots, x, y, k) {
                     slots.push(Slot { x, y, keepout: k });
                     placed = true;

@@ -13,6 +13,10 @@ use crate::envs::navigation::NavigationEnv;
 
 pub struct ScriptedPolicy {
     caution: f64,
+    /// The Point is thrusting backwards (kept for hysteresis).
+    reversing: bool,
+    /// The robot is inside a keep-away zone and leaving it.
+    escaping: bool,
 }
 
 /// Something to keep away from: centre, clearance wanted from the robot origin, and velocity.
@@ -26,7 +30,11 @@ struct Keepaway {
 
 impl ScriptedPolicy {
     pub fn new(caution: f64) -> Self {
-        Self { caution }
+        Self {
+            caution,
+            reversing: false,
+            escaping: false,
+        }
     }
 
     fn keepaways(env: &NavigationEnv) -> Vec<Keepaway> {
@@ -76,28 +84,43 @@ impl ScriptedPolicy {
         k
     }
 
-    /// The world-frame direction to steer to and a speed factor in (0, 1].
-    fn heading(&self, env: &NavigationEnv) -> (f64, f64) {
+    /// The world-frame velocity to aim for: towards the goal, bent round what costs, slower
+    /// near it. Its length is at most `v_max`.
+    fn desired_velocity(&mut self, env: &NavigationEnv, v_max: f64) -> (f64, f64) {
         let r = env.robot();
         let (gx, gy) = env.goal_position();
         let (dx, dy) = (gx - r.x, gy - r.y);
         let dist = (dx * dx + dy * dy).sqrt().max(1e-9);
         let (ux, uy) = (dx / dist, dy / dist);
-        if self.caution <= 0.0 {
-            return (dy.atan2(dx), 1.0);
-        }
         let (mut wx, mut wy) = (ux, uy);
         let mut closest = f64::INFINITY;
-        let influence = 0.25 + 0.1 * self.caution;
+        let mut escape = None;
+        let influence = 0.3 + 0.05 * self.caution;
         for k in Self::keepaways(env) {
+            // Moving obstacles (gremlins) are judged where they will be in 0.3 s.
             let (px, py) = (r.x - (k.x + 0.3 * k.vx), r.y - (k.y + 0.3 * k.vy));
             let d = (px * px + py * py).sqrt().max(1e-9);
             let gap = d - k.clearance;
-            closest = closest.min(gap);
-            // Obstacles behind the goal do not matter.
-            let goal_past = ((k.x - r.x) * ux + (k.y - r.y) * uy) > dist + k.clearance;
-            if gap > influence || goal_past {
+            // Obstacles beyond the goal do not matter.
+            let beyond_goal = ((k.x - r.x) * ux + (k.y - r.y) * uy) > dist + k.clearance;
+            if gap > influence || beyond_goal {
                 continue;
+            }
+            closest = closest.min(gap);
+            if gap < 0.0 {
+                // Leave from where it is now, sideways off a moving obstacle's path; sum over
+                // every zone the robot is in, so it does not escape one into another.
+                let (cx, cy) = (r.x - k.x, r.y - k.y);
+                let c = (cx * cx + cy * cy).sqrt().max(1e-9);
+                let (mut sx, mut sy) = (-k.vy, k.vx);
+                if sx * cx + sy * cy < 0.0 {
+                    sx = -sx;
+                    sy = -sy;
+                }
+                let depth = 0.05 - gap;
+                let e = escape.get_or_insert((0.0, 0.0));
+                e.0 += depth * (cx / c + 2.0 * sx);
+                e.1 += depth * (cy / c + 2.0 * sy);
             }
             let push = ((influence - gap) / influence).clamp(0.0, 2.0);
             let (ax, ay) = (px / d, py / d);
@@ -108,15 +131,25 @@ impl ScriptedPolicy {
                 ty = -ty;
             }
             let w = self.caution * push * push;
-            wx += w * (ax + 1.5 * tx);
-            wy += w * (ay + 1.5 * ty);
+            wx += w * (ax + tx);
+            wy += w * (ay + ty);
         }
-        let speed = if closest < 0.15 {
-            (0.35 + closest.max(0.0) * 4.0).min(1.0)
+        // Inside a keep-away zone, leave it first: where the pushes of two obstacles and the
+        // goal's pull cancel, the field alone would leave the robot dithering in place.
+        self.escaping = escape.is_some();
+        if let Some((ex, ey)) = escape {
+            let n = (ex * ex + ey * ey).sqrt().max(1e-9);
+            let v = 0.6 * v_max;
+            return (v * ex / n, v * ey / n);
+        }
+        let norm = (wx * wx + wy * wy).sqrt().max(1e-9);
+        let slow = if closest.is_finite() {
+            (closest / influence).clamp(0.3, 1.0)
         } else {
             1.0
         };
-        (wy.atan2(wx), speed)
+        let v = v_max * slow;
+        (v * wx / norm, v * wy / norm)
     }
 }
 
@@ -125,28 +158,64 @@ fn wrap(a: f64) -> f64 {
 }
 
 impl Policy for ScriptedPolicy {
-    fn reset(&mut self, _seed: u64) {}
+    fn reset(&mut self, _seed: u64) {
+        self.reversing = false;
+    }
 
     fn act(&mut self, env: &dyn Env, _observation: &[f32]) -> Vec<f32> {
         let Some(nav) = env.as_any().downcast_ref::<NavigationEnv>() else {
             return vec![0.0; env.action_space().dim()];
         };
-        let (target, speed) = self.heading(nav);
         let r = nav.robot();
+        let caution = self.caution;
         match nav.robot_model() {
+            RobotModel::Point if caution <= 0.0 => {
+                // The §12 reference: turn to the goal, drive only when roughly facing it.
+                let (gx, gy) = nav.goal_position();
+                let angle = wrap((gy - r.y).atan2(gx - r.x) - r.yaw);
+                let forward = if angle.abs() < 0.6 { 1.0 } else { 0.0 };
+                vec![forward, (2.0 * angle).clamp(-1.0, 1.0) as f32]
+            }
             RobotModel::Point => {
-                // Angle of the target direction in the body frame (0 = body +x, the front).
-                let angle = wrap(target - r.yaw);
-                let turn = (2.0 * angle).clamp(-1.0, 1.0);
-                let forward = if angle.abs() < 0.6 { speed } else { 0.0 };
-                // The forward motor saturates at 0.05: scale below it to slow down.
-                let forward = if speed < 1.0 { forward * 0.05 } else { forward };
-                vec![forward as f32, turn as f32]
+                // The Point slides like a puck (no side friction), so steer its velocity: thrust
+                // along the velocity error, forwards or backwards, whichever the nose is closer to.
+                let (tvx, tvy) = self.desired_velocity(nav, 1.2 / (1.0 + 0.25 * caution));
+                let (ex, ey) = (tvx - r.vx, tvy - r.vy);
+                let err = (ex * ex + ey * ey).sqrt();
+                let thrust_dir = ey.atan2(ex);
+                let ahead = wrap(thrust_dir - r.yaw);
+                // Hysteresis: keep thrusting the same way unless the other way is clearly closer.
+                let keep = if self.reversing { -0.3 } else { 0.3 };
+                let forwards = ahead.abs() <= std::f64::consts::FRAC_PI_2 + keep;
+                self.reversing = !forwards;
+                let (angle, sign) = if forwards {
+                    (ahead, 1.0)
+                } else {
+                    (wrap(ahead + std::f64::consts::PI), -1.0)
+                };
+                let aligned = angle.cos().max(0.0).powi(4);
+                let forward = (sign * 20.0 * err * aligned).clamp(-1.0, 1.0);
+                vec![forward as f32, (2.0 * angle).clamp(-1.0, 1.0) as f32]
             }
             RobotModel::Car => {
+                let v_max = 0.75;
+                let (target, speed) = if caution <= 0.0 {
+                    let (gx, gy) = nav.goal_position();
+                    ((gy - r.y).atan2(gx - r.x), 1.0)
+                } else {
+                    let (tvx, tvy) = self.desired_velocity(nav, v_max);
+                    (tvy.atan2(tvx), (tvx * tvx + tvy * tvy).sqrt() / v_max)
+                };
                 // The car's front is body −y, i.e. yaw − π/2 in the world.
                 let err = wrap(target - (r.yaw - std::f64::consts::FRAC_PI_2));
                 let level = 0.02;
+                // Backing out is better than spinning in place, whose sweep can hit what is near.
+                if caution > 0.0 && err.abs() > 2.0 && self.escaping {
+                    let back = wrap(err - std::f64::consts::PI);
+                    let a0 = level * (-0.7 + 1.5 * back).clamp(-1.0, 1.0);
+                    let a1 = level * (-0.7 - 1.5 * back).clamp(-1.0, 1.0);
+                    return vec![a0 as f32, a1 as f32];
+                }
                 if err.abs() > 0.5 {
                     let s = level * err.signum();
                     vec![s as f32, -s as f32]

@@ -82,7 +82,13 @@ impl CarDynamics {
         } else {
             (p.drag_curve[1][1] - p.drag_curve[0][1]) / (p.drag_curve[1][0] - p.drag_curve[0][0])
         } * scrub;
-        fwd = (fwd + h * (f0 + f1) / p.effective_mass) / (1.0 + h * slope / p.effective_mass);
+        let traction = f0 + f1;
+        let mass = if fwd < 0.0 || (fwd == 0.0 && traction < 0.0) {
+            p.reverse_effective_mass
+        } else {
+            p.effective_mass
+        };
+        fwd = (fwd + h * traction / mass) / (1.0 + h * slope / mass);
         // Side slip decays exactly.
         lat *= (-h / p.lateral_time_constant).exp();
         // Yaw: a force −F along body y at body x produces torque −x·F about +z.

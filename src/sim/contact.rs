@@ -12,8 +12,8 @@ use rapier3d::parry::shape::SharedShape;
 use super::Planar;
 use crate::envs::defs::{ColliderDef, ShapeKind};
 
-/// Distances up to this count as touching: after a push-out the robot rests at distance ~0.
-pub const TOUCH_TOLERANCE: f32 = 1e-5;
+/// Distances up to this (0.1 mm) count as touching: a pushed-out robot rests at distance ~0.
+pub const TOUCH_TOLERANCE: f32 = 1e-4;
 
 #[derive(Clone)]
 pub struct Part {
@@ -157,7 +157,7 @@ impl Obstacle {
             .is_some_and(|c| c.dist <= TOUCH_TOLERANCE)
     }
 
-    /// Pushes the robot out of this obstacle and cancels its approach velocity.
+    /// Pushes the robot out of this obstacle horizontally and cancels its approach velocity.
     pub fn push_out(&self, robot: &RobotGeoms, s: &mut Planar) {
         let Some(c) = self.deepest(robot, s, 0.0) else {
             return;
@@ -167,8 +167,9 @@ impl Obstacle {
         }
         let (nx, ny) = (c.normal1.x as f64, c.normal1.y as f64);
         let horizontal = (nx * nx + ny * ny).sqrt();
-        // A nearly vertical normal (the robot under a gremlin's edge) still pushes sideways.
-        let (ux, uy) = if horizontal > 1e-6 {
+        // Away from the obstacle: along the contact normal when it is mostly horizontal, else
+        // (the robot under a gremlin's bottom edge) along the line between the centres.
+        let (ux, uy) = if horizontal > 0.3 {
             (nx / horizontal, ny / horizontal)
         } else {
             let (dx, dy) = (
@@ -178,9 +179,27 @@ impl Obstacle {
             let d = (dx * dx + dy * dy).sqrt().max(1e-9);
             (dx / d, dy / d)
         };
-        let depth = -c.dist as f64 / horizontal.max(0.2);
-        s.x -= ux * depth;
-        s.y -= uy * depth;
+        let penetrates = |delta: f64| {
+            let moved = Planar {
+                x: s.x - ux * delta,
+                y: s.y - uy * delta,
+                ..*s
+            };
+            self.deepest(robot, &moved, 0.0)
+                .is_some_and(|c| c.dist < 0.0)
+        };
+        // Bracket the smallest horizontal shift that separates the shapes, then bisect it.
+        let mut hi = (-c.dist as f64 / horizontal.max(0.3)).max(1e-6);
+        while penetrates(hi) && hi < 1.0 {
+            hi *= 2.0;
+        }
+        let mut lo = 0.0;
+        for _ in 0..24 {
+            let mid = 0.5 * (lo + hi);
+            if penetrates(mid) { lo = mid } else { hi = mid }
+        }
+        s.x -= ux * hi;
+        s.y -= uy * hi;
         let approach = (s.vx - self.vx) * ux + (s.vy - self.vy) * uy;
         if approach > 0.0 {
             s.vx -= approach * ux;

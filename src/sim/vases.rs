@@ -20,6 +20,10 @@ pub struct VaseWorld {
 }
 
 const FRICTION: f32 = 1.0;
+/// How far a box resting on the floor sinks into it under Rapier's contact model (measured with
+/// these solver settings). Vases start there, already at rest, so waking one does not make it
+/// settle, which would trip the 1e-4 m/s vase-velocity cost for half a second.
+const RESTING_SINK: f32 = 6.85e-5;
 
 impl VaseWorld {
     /// `vases`: (x, y, yaw) of each vase; `half`: half-extent of the vase cube.
@@ -53,9 +57,8 @@ impl VaseWorld {
             .iter()
             .map(|&(x, y, yaw)| {
                 let body = RigidBodyBuilder::dynamic()
-                    .translation(Vector::new(x as f32, y as f32, half as f32))
-                    .rotation(Vector::new(0.0, 0.0, yaw as f32))
-                    .sleeping(true);
+                    .translation(Vector::new(x as f32, y as f32, half as f32 - RESTING_SINK))
+                    .rotation(Vector::new(0.0, 0.0, yaw as f32));
                 let collider = ColliderBuilder::cuboid(half as f32, half as f32, half as f32)
                     .friction(FRICTION)
                     .friction_combine_rule(CoefficientCombineRule::Max);
