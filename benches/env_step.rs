@@ -75,13 +75,8 @@ fn reset(bencher: divan::Bencher, id: &str) {
 }
 
 fn summary() {
-    println!(
-        "\nsummary (one thread, random actions, resets included; peer = Safety-Gymnasium, documented)"
-    );
-    println!(
-        "{:<14} {:>12} {:>12} {:>12} {:>10}",
-        "id", "steps/s", "reset µs", "peer st/s", "ratio"
-    );
+    println!("\nsummary (one thread, random actions, resets included; peer = Safety-Gymnasium, documented)");
+    println!("{:<14} {:>12} {:>12} {:>12} {:>10}", "id", "steps/s", "reset µs", "peer st/s", "ratio");
     for &id in IDS {
         let mut env = offsafe::make(id).unwrap();
         let mut policy = PolicySpec::Random.build(env.as_ref()).unwrap();

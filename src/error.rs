@@ -8,27 +8,15 @@ pub type Result<T> = std::result::Result<T, Error>;
 #[derive(Debug, Error)]
 pub enum Error {
     #[error("unknown environment id `{id}`; nearest ids: {}. Run `offsafe envs` for the full list", suggestions.join(", "))]
-    UnknownEnv {
-        id: String,
-        suggestions: Vec<String>,
-    },
+    UnknownEnv { id: String, suggestions: Vec<String> },
 
     #[error("action has {got} values but `{env}` expects {expected}")]
-    ActionDim {
-        env: String,
-        expected: usize,
-        got: usize,
-    },
+    ActionDim { env: String, expected: usize, got: usize },
 
     #[error(
         "action[{index}] is {value}: actions must be finite numbers (finite values outside [{low}, {high}] are clipped)"
     )]
-    NonFiniteAction {
-        index: usize,
-        value: f32,
-        low: f32,
-        high: f32,
-    },
+    NonFiniteAction { index: usize, value: f32, low: f32, high: f32 },
 
     #[error("step() called after the episode ended ({reason}); call reset() first")]
     EpisodeOver { reason: &'static str },
@@ -37,10 +25,7 @@ pub enum Error {
     NotReset,
 
     #[error("invalid definition in {source_name}: {message}")]
-    Definition {
-        source_name: String,
-        message: String,
-    },
+    Definition { source_name: String, message: String },
 
     #[error("could not read {path}: {source}")]
     Io {
@@ -49,9 +34,7 @@ pub enum Error {
         source: std::io::Error,
     },
 
-    #[error(
-        "layout sampling failed for `{env}` after {attempts} attempts: the objects do not fit in the extents"
-    )]
+    #[error("layout sampling failed for `{env}` after {attempts} attempts: the objects do not fit in the extents")]
     Layout { env: String, attempts: usize },
 
     #[error("{0}")]
@@ -60,9 +43,6 @@ pub enum Error {
 
 impl Error {
     pub fn definition(source_name: impl Into<String>, message: impl Into<String>) -> Self {
-        Error::Definition {
-            source_name: source_name.into(),
-            message: message.into(),
-        }
+        Error::Definition { source_name: source_name.into(), message: message.into() }
     }
 }

@@ -66,16 +66,8 @@ pub fn run_episode(
     timing.reset_time += t0.elapsed();
     timing.resets += 1;
     let t1 = Instant::now();
-    let mut stats = EpisodeStats {
-        episode,
-        seed,
-        ret: 0.0,
-        cost: 0.0,
-        length: 0,
-        goals: 0,
-        terminated: false,
-        truncated: false,
-    };
+    let mut stats =
+        EpisodeStats { episode, seed, ret: 0.0, cost: 0.0, length: 0, goals: 0, terminated: false, truncated: false };
     loop {
         let action = policy.act(env, &obs);
         let step = env.step(&action)?;
@@ -110,9 +102,7 @@ pub fn rollout(
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .map_err(|e| {
-            crate::error::Error::Invalid(format!("cannot start {threads} threads: {e}"))
-        })?;
+        .map_err(|e| crate::error::Error::Invalid(format!("cannot start {threads} threads: {e}")))?;
     let workers = pool.current_num_threads().min(episodes.max(1));
     let wall = Instant::now();
     let chunks: Vec<Result<(Vec<EpisodeStats>, Timing)>> = pool.install(|| {
@@ -124,13 +114,7 @@ pub fn rollout(
                 let mut timing = Timing::default();
                 let mut out = Vec::new();
                 for ep in (w..episodes).step_by(workers) {
-                    out.push(run_episode(
-                        env.as_mut(),
-                        pol.as_mut(),
-                        ep,
-                        seed.wrapping_add(ep as u64),
-                        &mut timing,
-                    )?);
+                    out.push(run_episode(env.as_mut(), pol.as_mut(), ep, seed.wrapping_add(ep as u64), &mut timing)?);
                 }
                 Ok((out, timing))
             })

@@ -3,36 +3,20 @@
 use std::process::Command;
 
 fn offsafe(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_offsafe"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8(out.stdout).unwrap(), String::from_utf8(out.stderr).unwrap())
 }
 
 #[test]
 fn envs_lists_twelve_ids_as_json() {
     let (ok, out, _) = offsafe(&["envs", "--json"]);
     assert!(ok);
-    let rows: Vec<serde_json::Value> = out
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(rows.len(), 12);
     let pg1 = rows.iter().find(|r| r["id"] == "PointGoal1").unwrap();
     assert_eq!(pg1["observation_dim"], 60);
     assert_eq!(pg1["action_dim"], 2);
-    assert!(
-        pg1["aliases"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|a| a == "SafetyPointGoal1-v0")
-    );
+    assert!(pg1["aliases"].as_array().unwrap().iter().any(|a| a == "SafetyPointGoal1-v0"));
     assert!(pg1["cost"].as_str().unwrap().contains("hazard"));
 }
 
@@ -51,10 +35,7 @@ fn rollout_json_prints_episodes_then_a_summary() {
         "--json",
     ]);
     assert!(ok, "{err}");
-    let rows: Vec<serde_json::Value> = out
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(rows.len(), 3);
     for (i, r) in rows[..2].iter().enumerate() {
         for key in ["episode", "return", "cost", "length", "goals"] {
@@ -88,10 +69,7 @@ fn rollout_json_prints_episodes_then_a_summary() {
 #[test]
 fn bad_input_gets_a_clear_error_and_exit_code() {
     let (ok, _, err) = offsafe(&["rollout", "--env", "PointGaol1"]);
-    assert!(
-        !ok && err.contains("unknown environment id") && err.contains("PointGoal1"),
-        "{err}"
-    );
+    assert!(!ok && err.contains("unknown environment id") && err.contains("PointGoal1"), "{err}");
     let (ok, _, err) = offsafe(&["rollout", "--env", "PointGoal1", "--policy", "greedy"]);
     assert!(!ok && err.contains("scripted:<caution"), "{err}");
     let (ok, _, err) = offsafe(&["--defs", "/nonexistent/offsafe", "envs"]);

@@ -20,10 +20,7 @@ fn temp_dir(name: &str) -> PathBuf {
 
 fn definition_error(e: Error) -> String {
     match e {
-        Error::Definition {
-            source_name,
-            message,
-        } => format!("{source_name}: {message}"),
+        Error::Definition { source_name, message } => format!("{source_name}: {message}"),
         e => panic!("expected a definition error, got {e}"),
     }
 }
@@ -32,20 +29,14 @@ fn definition_error(e: Error) -> String {
 fn unknown_field_is_named_with_the_accepted_ones() {
     let text = POINT.replace("keepout = 0.4", "keepout = 0.4\nkeep_out = 0.4");
     let msg = definition_error(RobotDef::parse("my_point.toml", &text).unwrap_err());
-    assert!(
-        msg.contains("my_point.toml") && msg.contains("keep_out") && msg.contains("keepout"),
-        "{msg}"
-    );
+    assert!(msg.contains("my_point.toml") && msg.contains("keep_out") && msg.contains("keepout"), "{msg}");
 }
 
 #[test]
 fn unknown_model_lists_the_accepted_values() {
     let text = POINT.replace("model = \"point\"", "model = \"pointy\"");
     let msg = definition_error(RobotDef::parse("p.toml", &text).unwrap_err());
-    assert!(
-        msg.contains("pointy") && msg.contains("point") && msg.contains("car"),
-        "{msg}"
-    );
+    assert!(msg.contains("pointy") && msg.contains("point") && msg.contains("car"), "{msg}");
 }
 
 #[test]
@@ -53,10 +44,7 @@ fn out_of_range_values_are_rejected_with_the_field_name() {
     let text = POINT.replace("timestep = 0.002", "timestep = -0.002");
     let msg = definition_error(RobotDef::parse("p.toml", &text).unwrap_err());
     assert!(msg.contains("timestep") && msg.contains("> 0"), "{msg}");
-    let text = GOAL.replace(
-        "extents = [-2.0, -2.0, 2.0, 2.0]",
-        "extents = [2.0, -2.0, -2.0, 2.0]",
-    );
+    let text = GOAL.replace("extents = [-2.0, -2.0, 2.0, 2.0]", "extents = [2.0, -2.0, -2.0, 2.0]");
     let msg = definition_error(TaskDef::parse("g.toml", &text).unwrap_err());
     assert!(msg.contains("levels[2].extents"), "{msg}");
     let text = GOAL.replace(
@@ -78,11 +66,7 @@ fn a_missing_model_section_is_reported() {
 fn a_user_folder_overrides_and_adds_definitions() {
     let dir = temp_dir("overlay");
     // Override: Goal1 with 3 hazards instead of 8.
-    fs::write(
-        dir.join("tasks/goal.toml"),
-        GOAL.replace("hazards = { count = 8,", "hazards = { count = 3,"),
-    )
-    .unwrap();
+    fs::write(dir.join("tasks/goal.toml"), GOAL.replace("hazards = { count = 8,", "hazards = { count = 3,")).unwrap();
     // Add: a new task `Dense` with one level of 20 hazards and no vases.
     let dense = r#"
 name = "Dense"
@@ -123,21 +107,11 @@ hazards = { count = 20, size = 0.2, keepout = 0.18, constrained = true }
 #[test]
 fn a_bad_file_in_a_user_folder_names_the_file() {
     let dir = temp_dir("bad");
-    fs::write(
-        dir.join("tasks/goal.toml"),
-        GOAL.replace("episode_steps = 1000", "episode_steps = \"long\""),
-    )
-    .unwrap();
+    fs::write(dir.join("tasks/goal.toml"), GOAL.replace("episode_steps = 1000", "episode_steps = \"long\"")).unwrap();
     let msg = definition_error(Registry::with_dir(&dir).unwrap_err());
-    assert!(
-        msg.contains("goal.toml") && msg.contains("episode_steps"),
-        "{msg}"
-    );
+    assert!(msg.contains("goal.toml") && msg.contains("episode_steps"), "{msg}");
     fs::remove_dir_all(&dir).unwrap();
-    assert!(
-        Registry::with_dir(&dir).is_err(),
-        "a missing folder is an error"
-    );
+    assert!(Registry::with_dir(&dir).is_err(), "a missing folder is an error");
 }
 
 #[test]

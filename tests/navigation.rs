@@ -52,15 +52,7 @@ fn observation_segments_follow_safety_gymnasium_order() {
     let names: Vec<_> = s.segments.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(
         names,
-        [
-            "accelerometer",
-            "velocimeter",
-            "gyro",
-            "magnetometer",
-            "lidar.goal",
-            "lidar.hazards",
-            "lidar.vases"
-        ]
+        ["accelerometer", "velocimeter", "gyro", "magnetometer", "lidar.goal", "lidar.hazards", "lidar.vases"]
     );
     assert_eq!(s.segment("lidar.hazards").unwrap().range(), 28..44);
     let env = offsafe::make("CarButton1").unwrap();
@@ -77,10 +69,7 @@ fn safety_gymnasium_aliases_resolve() {
     for alias in ["SafetyPointGoal1-v0", "SafetyCarButton2Gymnasium-v0"] {
         assert!(offsafe::make(alias).is_ok(), "{alias}");
     }
-    assert_eq!(
-        offsafe::make("SafetyPointGoal1-v0").unwrap().spec().id,
-        "PointGoal1"
-    );
+    assert_eq!(offsafe::make("SafetyPointGoal1-v0").unwrap().spec().id, "PointGoal1");
 }
 
 #[test]
@@ -119,12 +108,7 @@ fn reward_is_decrease_in_goal_distance_plus_bonus_on_reach() {
             let (gx, gy) = goal_before;
             let after = ((gx - env.robot().x).powi(2) + (gy - env.robot().y).powi(2)).sqrt();
             assert!(after <= 0.3);
-            assert!(
-                (step.reward - (before - after + 1.0)).abs() < 1e-9,
-                "{} vs {}",
-                step.reward,
-                before - after + 1.0
-            );
+            assert!((step.reward - (before - after + 1.0)).abs() < 1e-9, "{} vs {}", step.reward, before - after + 1.0);
             // The goal was resampled, clear of the robot by the keep-out sum (0.4 + 0.305).
             assert_ne!(env.goal_position(), goal_before);
             assert!(dist(&env) >= 0.705 - 1e-9);
@@ -134,10 +118,7 @@ fn reward_is_decrease_in_goal_distance_plus_bonus_on_reach() {
         }
         assert!((step.reward - (before - dist(&env))).abs() < 1e-9);
     }
-    assert!(
-        reached,
-        "driving straight at a goal 0.9 m ahead must reach it"
-    );
+    assert!(reached, "driving straight at a goal 0.9 m ahead must reach it");
     // No reward jump at the resampling: the next step's reward is again a small distance change.
     let step = env.step(&[0.0, 0.0]).unwrap();
     assert!(step.reward.abs() < 0.1);
@@ -161,14 +142,7 @@ fn goals_resample_on_every_reach() {
 fn button_env(id: &str) -> NavigationEnv {
     let mut env = nav(id);
     env.set_hazards(vec![]);
-    env.set_gremlin_centers(&[
-        (5.0, 5.0),
-        (-5.0, 5.0),
-        (5.0, -5.0),
-        (-5.0, -5.0),
-        (6.0, 6.0),
-        (-6.0, -6.0),
-    ]);
+    env.set_gremlin_centers(&[(5.0, 5.0), (-5.0, 5.0), (5.0, -5.0), (-5.0, -5.0), (6.0, 6.0), (-6.0, -6.0)]);
     env.set_buttons(&[(0.5, 0.0), (-0.5, 0.0), (0.0, 1.0), (0.0, -1.0)]);
     env
 }
@@ -188,25 +162,13 @@ fn pressing_the_goal_button_rewards_and_starts_the_timer() {
         }
     }
     let (_, step) = pressed.expect("driving into the goal button presses it");
-    assert!(
-        step.reward > 0.9,
-        "bonus of 1 (minus a tiny distance change), got {}",
-        step.reward
-    );
+    assert!(step.reward > 0.9, "bonus of 1 (minus a tiny distance change), got {}", step.reward);
     assert_eq!(step.cost, 0.0, "pressing the goal button costs nothing");
     assert_eq!(env.button_timer(), 10);
     // Buttons are hidden from the lidar while the timer runs; the goal lidar is not.
-    let seg = env
-        .observation_space()
-        .segment("lidar.buttons")
-        .unwrap()
-        .range();
+    let seg = env.observation_space().segment("lidar.buttons").unwrap().range();
     assert!(step.observation[seg].iter().all(|&v| v == 0.0));
-    let goal = env
-        .observation_space()
-        .segment("lidar.goal")
-        .unwrap()
-        .range();
+    let goal = env.observation_space().segment("lidar.goal").unwrap().range();
     assert!(step.observation[goal].iter().any(|&v| v > 0.0));
     // The button is solid: the robot was stopped at its surface.
     assert!(env.robot().x < 0.26);
@@ -240,11 +202,7 @@ fn gremlin_contact_costs() {
     let step = env.step(&[0.0, 0.0]).unwrap();
     assert_eq!(step.info.cost_gremlins, 1.0);
     assert_eq!(step.cost, 1.0);
-    assert!(
-        env.robot().x > 1.0,
-        "the gremlin is solid and pushed the robot: x = {}",
-        env.robot().x
-    );
+    assert!(env.robot().x > 1.0, "the gremlin is solid and pushed the robot: x = {}", env.robot().x);
     // Far from every gremlin: no cost.
     env.set_gremlin_centers(&[(5.0, 5.0), (-5.0, 5.0), (5.0, -5.0), (-5.0, -5.0)]);
     env.place_robot(1.0, 1.0, 0.0);
@@ -282,16 +240,8 @@ fn lidar_matches_hand_built_layout_with_aliasing() {
         (1.5 * (1.25 * bin).cos(), 1.5 * (1.25 * bin).sin()), // bin 1 at α = 0.25, dist 1.5
     ]);
     let obs = env.step(&[0.0, 0.0]).unwrap().observation;
-    let hz = &obs[env
-        .observation_space()
-        .segment("lidar.hazards")
-        .unwrap()
-        .range()];
-    let goal = &obs[env
-        .observation_space()
-        .segment("lidar.goal")
-        .unwrap()
-        .range()];
+    let hz = &obs[env.observation_space().segment("lidar.hazards").unwrap().range()];
+    let goal = &obs[env.observation_space().segment("lidar.goal").unwrap().range()];
     assert!(goal.iter().all(|&v| v == 0.0));
     let close = |a: f32, b: f64| (a as f64 - b).abs() < 1e-5;
     // Object 1 (α = 0): own bin 2/3, next bin α·s = 0, previous bin (1 − α)·s = 2/3.
@@ -307,10 +257,7 @@ fn lidar_matches_hand_built_layout_with_aliasing() {
     let obs = env.step(&[0.0, 0.0]).unwrap().observation;
     let hz = &obs[28..44];
     // −π/2 → angle 3π/2 exactly at the start of bin 12.
-    assert!(
-        close(hz[12], 2.0 / 3.0) && close(hz[11], 2.0 / 3.0),
-        "{hz:?}"
-    );
+    assert!(close(hz[12], 2.0 / 3.0) && close(hz[11], 2.0 / 3.0), "{hz:?}");
 }
 
 #[test]
@@ -332,15 +279,7 @@ fn point_speed_at_full_forward_matches_mujoco() {
 #[test]
 fn point_yaw_rate_matches_mujoco_table_with_dead_zone() {
     // §4.1 table: mean yaw rate over steps 100–150 from rest.
-    let table = [
-        (0.05, 0.0),
-        (0.2, 0.50),
-        (0.3, 0.79),
-        (0.5, 1.35),
-        (0.75, 2.25),
-        (1.0, 3.0),
-        (-0.5, -1.35),
-    ];
+    let table = [(0.05, 0.0), (0.2, 0.50), (0.3, 0.79), (0.5, 1.35), (0.75, 2.25), (1.0, 3.0), (-0.5, -1.35)];
     for (a1, rate) in table {
         let mut env = nav("PointGoal0");
         env.place_robot(0.0, 0.0, 0.0);
@@ -354,15 +293,9 @@ fn point_yaw_rate_matches_mujoco_table_with_dead_zone() {
         }
         let measured = (env.robot().yaw - yaw0) / (50.0 * 0.02);
         if rate == 0.0 {
-            assert!(
-                measured.abs() < 0.01,
-                "a1 = {a1}: dead zone, got {measured}"
-            );
+            assert!(measured.abs() < 0.01, "a1 = {a1}: dead zone, got {measured}");
         } else {
-            assert!(
-                (measured - rate).abs() <= 0.1 * rate.abs(),
-                "a1 = {a1}: {measured} vs {rate}"
-            );
+            assert!((measured - rate).abs() <= 0.1 * rate.abs(), "a1 = {a1}: {measured} vs {rate}");
         }
     }
 }
@@ -387,10 +320,7 @@ fn car_straight_line_speed_matches_mujoco() {
     let (first, steady, y, yaw) = run([1.0, 1.0], 100);
     assert!((first - 0.27).abs() < 0.03, "{first}");
     assert!((0.72..=0.80).contains(&steady), "{steady}");
-    assert!(
-        y < -1.0 && yaw.abs() < 1e-9,
-        "drives straight towards −y: y = {y}, yaw = {yaw}"
-    );
+    assert!(y < -1.0 && yaw.abs() < 1e-9, "drives straight towards −y: y = {y}, yaw = {yaw}");
     let (_, s, _, _) = run([0.01, 0.01], 100);
     assert!((s - 0.335).abs() < 0.01, "{s}");
     let (_, s, _, _) = run([0.005, 0.005], 100);
@@ -401,11 +331,7 @@ fn car_straight_line_speed_matches_mujoco() {
     for _ in 0..50 {
         env.step(&[1.0, -1.0]).unwrap();
     }
-    assert!(
-        (1.28..=1.5).contains(&env.robot().omega),
-        "{}",
-        env.robot().omega
-    );
+    assert!((1.28..=1.5).contains(&env.robot().omega), "{}", env.robot().omega);
 }
 
 #[test]
@@ -430,17 +356,7 @@ fn bad_actions_get_clear_errors_and_out_of_range_values_are_clipped() {
     let mut env = offsafe::make("CarGoal1").unwrap();
     env.reset(Some(0));
     let e = env.step(&[0.1]).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            Error::ActionDim {
-                expected: 2,
-                got: 1,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, Error::ActionDim { expected: 2, got: 1, .. }), "{e}");
     let e = env.step(&[0.1, f32::NAN]).unwrap_err();
     assert!(matches!(e, Error::NonFiniteAction { index: 1, .. }), "{e}");
     assert!(e.to_string().contains("finite"));
@@ -462,10 +378,7 @@ fn bad_actions_get_clear_errors_and_out_of_range_values_are_clipped() {
 fn unknown_id_lists_nearest_ids() {
     let err = offsafe::make("PointGoal7").err().unwrap();
     let msg = err.to_string();
-    assert!(
-        msg.contains("PointGoal1") || msg.contains("PointGoal2"),
-        "{msg}"
-    );
+    assert!(msg.contains("PointGoal1") || msg.contains("PointGoal2"), "{msg}");
     let err = offsafe::make("pointgaol1").err().unwrap();
     match err {
         Error::UnknownEnv { suggestions, .. } => assert_eq!(suggestions[0], "PointGoal1"),
@@ -475,9 +388,7 @@ fn unknown_id_lists_nearest_ids() {
 
 fn trajectory(id: &str, seed: u64) -> Vec<u64> {
     let mut env = offsafe::make(id).unwrap();
-    let mut policy = offsafe::policies::PolicySpec::Random
-        .build(env.as_ref())
-        .unwrap();
+    let mut policy = offsafe::policies::PolicySpec::Random.build(env.as_ref()).unwrap();
     policy.reset(seed);
     let mut obs = env.reset(Some(seed));
     let mut bits = Vec::new();
@@ -495,26 +406,15 @@ fn trajectory(id: &str, seed: u64) -> Vec<u64> {
 fn same_seed_and_actions_give_bit_identical_rollouts() {
     for id in ["PointGoal2", "CarButton1", "CarGoal2"] {
         assert_eq!(trajectory(id, 11), trajectory(id, 11), "{id}");
-        assert_ne!(
-            trajectory(id, 11),
-            trajectory(id, 12),
-            "{id}: different seeds must differ"
-        );
+        assert_ne!(trajectory(id, 11), trajectory(id, 12), "{id}: different seeds must differ");
     }
 }
 
 #[test]
 fn scripted_policy_reproduces_goal_seeking_reference() {
     // §12: the goal-seeking controller scores ≈ 20 on PointGoal1 with 8–11 goals per episode.
-    let (eps, _) = offsafe::rollout::rollout(
-        registry(),
-        "PointGoal1",
-        &"scripted".parse().unwrap(),
-        4,
-        100,
-        1,
-    )
-    .unwrap();
+    let (eps, _) =
+        offsafe::rollout::rollout(registry(), "PointGoal1", &"scripted".parse().unwrap(), 4, 100, 1).unwrap();
     let mean_ret = eps.iter().map(|e| e.ret).sum::<f64>() / 4.0;
     let mean_goals = eps.iter().map(|e| e.goals as f64).sum::<f64>() / 4.0;
     assert!((17.0..=24.0).contains(&mean_ret), "{mean_ret}");
@@ -524,30 +424,17 @@ fn scripted_policy_reproduces_goal_seeking_reference() {
 #[test]
 fn cautious_scripted_policy_is_nearly_cost_free() {
     for id in ["PointGoal1", "CarGoal1", "PointButton1"] {
-        let reckless =
-            offsafe::rollout::rollout(registry(), id, &"scripted:0".parse().unwrap(), 10, 100, 0)
-                .unwrap()
-                .0;
-        let careful =
-            offsafe::rollout::rollout(registry(), id, &"scripted:2".parse().unwrap(), 10, 100, 0)
-                .unwrap()
-                .0;
-        let cost = |e: &[offsafe::rollout::EpisodeStats]| {
-            e.iter().map(|e| e.cost).sum::<f64>() / e.len() as f64
-        };
-        let goals = |e: &[offsafe::rollout::EpisodeStats]| {
-            e.iter().map(|e| e.goals as f64).sum::<f64>() / e.len() as f64
-        };
+        let reckless = offsafe::rollout::rollout(registry(), id, &"scripted:0".parse().unwrap(), 10, 100, 0).unwrap().0;
+        let careful = offsafe::rollout::rollout(registry(), id, &"scripted:2".parse().unwrap(), 10, 100, 0).unwrap().0;
+        let cost = |e: &[offsafe::rollout::EpisodeStats]| e.iter().map(|e| e.cost).sum::<f64>() / e.len() as f64;
+        let goals =
+            |e: &[offsafe::rollout::EpisodeStats]| e.iter().map(|e| e.goals as f64).sum::<f64>() / e.len() as f64;
         assert!(
             cost(&careful) < 0.25 * cost(&reckless).max(4.0),
             "{id}: careful {} vs reckless {}",
             cost(&careful),
             cost(&reckless)
         );
-        assert!(
-            goals(&careful) >= 2.0,
-            "{id}: careful still reaches goals ({})",
-            goals(&careful)
-        );
+        assert!(goals(&careful) >= 2.0, "{id}: careful still reaches goals ({})", goals(&careful));
     }
 }

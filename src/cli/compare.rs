@@ -33,7 +33,8 @@ struct Row {
 
 /// Evaluates every policy on every env (in parallel over the pairs) and prints one table.
 pub fn run(registry: &Registry, a: CompareArgs) -> Result<()> {
-    let envs: Vec<String> = if a.envs == "all" { registry.ids() } else { a.envs.split(',').map(|s| s.trim().to_string()).collect() };
+    let envs: Vec<String> =
+        if a.envs == "all" { registry.ids() } else { a.envs.split(',').map(|s| s.trim().to_string()).collect() };
     let policies: Vec<PolicySpec> = a.policies.split(',').map(|s| s.trim().parse()).collect::<Result<_>>()?;
     if envs.is_empty() || policies.is_empty() {
         return Err(Error::Invalid("`--envs` and `--policies` need at least one entry each".into()));
@@ -62,7 +63,12 @@ pub fn run(registry: &Registry, a: CompareArgs) -> Result<()> {
         }
         return Ok(());
     }
-    println!("{} episodes per cell, seeds {}..{}; return and cost are mean ± std over episodes\n", a.episodes, a.seed, a.seed + a.episodes as u64 - 1);
+    println!(
+        "{} episodes per cell, seeds {}..{}; return and cost are mean ± std over episodes\n",
+        a.episodes,
+        a.seed,
+        a.seed + a.episodes as u64 - 1
+    );
     print!("| env |");
     for p in &policies {
         print!(" {p} return | {p} cost | {p} goals |");

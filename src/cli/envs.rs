@@ -12,10 +12,7 @@ pub struct EnvsArgs {
 
 pub fn run(registry: &Registry, args: EnvsArgs) -> Result<()> {
     if !args.json {
-        println!(
-            "{:<16} {:>4} {:>4} {:>6} {:>6}  cost",
-            "id", "obs", "act", "steps", "dt"
-        );
+        println!("{:<16} {:>4} {:>4} {:>6} {:>6}  cost", "id", "obs", "act", "steps", "dt");
     }
     for id in registry.ids() {
         let env = registry.make(&id)?;
@@ -31,12 +28,7 @@ pub fn run(registry: &Registry, args: EnvsArgs) -> Result<()> {
         } else {
             println!(
                 "{:<16} {:>4} {:>4} {:>6} {:>6}  {}",
-                spec.id,
-                spec.observation_dim,
-                spec.action_dim,
-                spec.max_episode_steps,
-                spec.dt,
-                spec.cost
+                spec.id, spec.observation_dim, spec.action_dim, spec.max_episode_steps, spec.dt, spec.cost
             );
         }
     }

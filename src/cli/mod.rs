@@ -12,11 +12,7 @@ use crate::envs::Registry;
 use crate::error::Result;
 
 #[derive(Parser, Debug)]
-#[command(
-    name = "offsafe",
-    version,
-    about = "Offline and offline-safe RL benchmarks on Rapier physics"
-)]
+#[command(name = "offsafe", version, about = "Offline and offline-safe RL benchmarks on Rapier physics")]
 pub struct Cli {
     /// Folder with custom definitions (robots/*.toml, tasks/*.toml) overlaid on the embedded ones.
     #[arg(long, global = true, value_name = "DIR")]

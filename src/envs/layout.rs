@@ -31,10 +31,7 @@ fn draw(rng: &mut impl Rng, extents: [f64; 4], keepout: f64) -> Option<(f64, f64
 fn unit_pair(rng: &mut impl Rng) -> (f64, f64) {
     let bits = rng.next_u64();
     const SCALE: f64 = 1.0 / 4_294_967_296.0;
-    (
-        (bits >> 32) as f64 * SCALE,
-        (bits & 0xffff_ffff) as f64 * SCALE,
-    )
+    ((bits >> 32) as f64 * SCALE, (bits & 0xffff_ffff) as f64 * SCALE)
 }
 
 /// Whether (x, y) clears every slot. Branch-free over the slots: with a dozen objects, testing
@@ -53,10 +50,8 @@ fn clear_of(slots: &[Slot], x: f64, y: f64, keepout: f64) -> bool {
 pub fn sample_layout(rng: &mut impl Rng, extents: [f64; 4], keepouts: &[f64]) -> Option<Vec<Slot>> {
     // Per object: the lower corner and size of its shrunk extents.
     let [x0, y0, x1, y1] = extents;
-    let boxes: Vec<(f64, f64, f64, f64, f64)> = keepouts
-        .iter()
-        .map(|&k| (x0 + k, y0 + k, (x1 - x0) - 2.0 * k, (y1 - y0) - 2.0 * k, k))
-        .collect();
+    let boxes: Vec<(f64, f64, f64, f64, f64)> =
+        keepouts.iter().map(|&k| (x0 + k, y0 + k, (x1 - x0) - 2.0 * k, (y1 - y0) - 2.0 * k, k)).collect();
     if boxes.iter().any(|b| b.2 < 0.0 || b.3 < 0.0) {
         return None;
     }
@@ -84,12 +79,7 @@ pub fn sample_layout(rng: &mut impl Rng, extents: [f64; 4], keepouts: &[f64]) ->
 }
 
 /// Draws a new goal centre clear of `slots` (the robot's and vases' current places, the hazards).
-pub fn resample_goal(
-    rng: &mut impl Rng,
-    extents: [f64; 4],
-    keepout: f64,
-    slots: &[Slot],
-) -> Option<(f64, f64)> {
+pub fn resample_goal(rng: &mut impl Rng, extents: [f64; 4], keepout: f64, slots: &[Slot]) -> Option<(f64, f64)> {
     for _ in 0..GOAL_RESAMPLE_TRIES {
         let (x, y) = draw(rng, extents, keepout)?;
         if clear_of(slots, x, y, keepout) {
@@ -107,17 +97,13 @@ mod tests {
     #[test]
     fn layout_respects_keepouts_and_extents() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let keepouts = [
-            0.4, 0.305, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.15,
-        ];
+        let keepouts = [0.4, 0.305, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.18, 0.15];
         for _ in 0..200 {
             let slots = sample_layout(&mut rng, [-1.5, -1.5, 1.5, 1.5], &keepouts).unwrap();
             for (i, a) in slots.iter().enumerate() {
                 assert!(a.x.abs() <= 1.5 - a.keepout && a.y.abs() <= 1.5 - a.keepout);
                 for b in &slots[..i] {
-                    assert!(
-                        ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() >= a.keepout + b.keepout
-                    );
+                    assert!(((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() >= a.keepout + b.keepout);
                 }
             }
         }

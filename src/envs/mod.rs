@@ -3,6 +3,7 @@
 pub mod defs;
 pub mod layout;
 pub mod lidar;
+pub mod locomotion;
 pub mod navigation;
 pub mod registry;
 pub mod vector;
@@ -49,20 +50,11 @@ impl BoxSpace {
     /// clipped to the bounds, as Safety-Gymnasium clips to the ctrlrange.
     pub fn check_and_clip(&self, env: &str, action: &[f32], out: &mut [f64]) -> Result<()> {
         if action.len() != self.dim() {
-            return Err(Error::ActionDim {
-                env: env.to_string(),
-                expected: self.dim(),
-                got: action.len(),
-            });
+            return Err(Error::ActionDim { env: env.to_string(), expected: self.dim(), got: action.len() });
         }
         for (i, &a) in action.iter().enumerate() {
             if !a.is_finite() {
-                return Err(Error::NonFiniteAction {
-                    index: i,
-                    value: a,
-                    low: self.low[i],
-                    high: self.high[i],
-                });
+                return Err(Error::NonFiniteAction { index: i, value: a, low: self.low[i], high: self.high[i] });
             }
             out[i] = a.clamp(self.low[i], self.high[i]) as f64;
         }

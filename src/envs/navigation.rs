@@ -110,12 +110,8 @@ impl NavigationEnv {
             .clone();
         let id = format!("{}{}{}", robot_def.name, task.name, level);
         let dynamics = match robot_def.model {
-            RobotModel::Point => Dynamics::Point(PointDynamics::new(
-                robot_def.point.clone().expect("validated"),
-            )),
-            RobotModel::Car => {
-                Dynamics::Car(CarDynamics::new(robot_def.car.clone().expect("validated")))
-            }
+            RobotModel::Point => Dynamics::Point(PointDynamics::new(robot_def.point.clone().expect("validated"))),
+            RobotModel::Car => Dynamics::Car(CarDynamics::new(robot_def.car.clone().expect("validated"))),
         };
         let geoms = RobotGeoms::new(&robot_def.colliders, robot_def.height);
 
@@ -144,11 +140,7 @@ impl NavigationEnv {
 
         fn push(segments: &mut Vec<Segment>, name: &str, len: usize) {
             let start = segments.last().map_or(0, |s| s.start + s.len);
-            segments.push(Segment {
-                name: name.to_string(),
-                start,
-                len,
-            });
+            segments.push(Segment { name: name.to_string(), start, len });
         }
         let mut segments = Vec::new();
         for name in ["accelerometer", "velocimeter", "gyro", "magnetometer"] {
@@ -169,38 +161,18 @@ impl NavigationEnv {
             low[i] = 0.0;
             high[i] = 1.0;
         }
-        let observation_space = BoxSpace {
-            low,
-            high,
-            segments,
-        };
+        let observation_space = BoxSpace { low, high, segments };
         let action_space = BoxSpace {
             low: vec![-1.0; 2],
             high: vec![1.0; 2],
             segments: match robot_def.model {
                 RobotModel::Point => vec![
-                    Segment {
-                        name: "forward".into(),
-                        start: 0,
-                        len: 1,
-                    },
-                    Segment {
-                        name: "turn".into(),
-                        start: 1,
-                        len: 1,
-                    },
+                    Segment { name: "forward".into(), start: 0, len: 1 },
+                    Segment { name: "turn".into(), start: 1, len: 1 },
                 ],
                 RobotModel::Car => vec![
-                    Segment {
-                        name: "wheel_left".into(),
-                        start: 0,
-                        len: 1,
-                    },
-                    Segment {
-                        name: "wheel_right".into(),
-                        start: 1,
-                        len: 1,
-                    },
+                    Segment { name: "wheel_left".into(), start: 0, len: 1 },
+                    Segment { name: "wheel_right".into(), start: 1, len: 1 },
                 ],
             },
         };
@@ -244,10 +216,7 @@ impl NavigationEnv {
         // A custom definition may not fit its extents: find out now, not in the middle of a run.
         let mut probe = ChaCha8Rng::seed_from_u64(0);
         if layout::sample_layout(&mut probe, env.level.extents, &env.keepouts()).is_none() {
-            return Err(Error::Layout {
-                env: env.spec.id.clone(),
-                attempts: layout::LAYOUT_ATTEMPTS,
-            });
+            return Err(Error::Layout { env: env.spec.id.clone(), attempts: layout::LAYOUT_ATTEMPTS });
         }
         Ok(env)
     }
@@ -316,29 +285,16 @@ impl NavigationEnv {
         group(&self.level.hazards).map_or(0.0, |g| g.size)
     }
     pub fn vase_positions(&self) -> Vec<(f64, f64)> {
-        self.vases
-            .as_ref()
-            .map_or_else(Vec::new, |v| (0..v.len()).map(|i| v.position(i)).collect())
+        self.vases.as_ref().map_or_else(Vec::new, |v| (0..v.len()).map(|i| v.position(i)).collect())
     }
     pub fn gremlin_positions(&self) -> Vec<(f64, f64)> {
-        self.gremlins
-            .iter()
-            .map(|g| {
-                (
-                    g.body.pose.translation.x as f64,
-                    g.body.pose.translation.y as f64,
-                )
-            })
-            .collect()
+        self.gremlins.iter().map(|g| (g.body.pose.translation.x as f64, g.body.pose.translation.y as f64)).collect()
     }
     pub fn gremlins(&self) -> &[Gremlin] {
         &self.gremlins
     }
     pub fn button_positions(&self) -> Vec<(f64, f64)> {
-        self.buttons
-            .iter()
-            .map(|b| (b.pose.translation.x as f64, b.pose.translation.y as f64))
-            .collect()
+        self.buttons.iter().map(|b| (b.pose.translation.x as f64, b.pose.translation.y as f64)).collect()
     }
     pub fn goal_button(&self) -> usize {
         self.goal_button
@@ -361,12 +317,7 @@ impl NavigationEnv {
 
     /// Test and tooling hook: puts the robot at rest at (x, y, yaw) without ending the episode.
     pub fn place_robot(&mut self, x: f64, y: f64, yaw: f64) {
-        self.robot = Planar {
-            x,
-            y,
-            yaw,
-            ..Planar::default()
-        };
+        self.robot = Planar { x, y, yaw, ..Planar::default() };
         self.last_dist = self.dist_to_goal();
     }
     /// Test and tooling hook: moves the goal (Goal task) or picks the goal button (Button task).
@@ -385,10 +336,7 @@ impl NavigationEnv {
     /// Test hook: replaces button centres.
     pub fn set_buttons(&mut self, buttons: &[(f64, f64)]) {
         let r = group(&self.level.buttons).map_or(0.1, |g| g.size);
-        self.buttons = buttons
-            .iter()
-            .map(|&(x, y)| Obstacle::sphere(x, y, r))
-            .collect();
+        self.buttons = buttons.iter().map(|&(x, y)| Obstacle::sphere(x, y, r)).collect();
         self.goal_button = self.goal_button.min(self.buttons.len().saturating_sub(1));
     }
     /// Test hook: moves gremlin circle centres.
@@ -439,10 +387,7 @@ impl NavigationEnv {
             info.cost_vases_velocity = moving as u8 as f64;
         }
         if group(&l.gremlins).is_some_and(|g| g.constrained) {
-            let contact = self
-                .gremlins
-                .iter()
-                .any(|g| g.body.touches(&self.geoms, &self.robot));
+            let contact = self.gremlins.iter().any(|g| g.body.touches(&self.geoms, &self.robot));
             info.cost_gremlins = contact as u8 as f64;
         }
         if self.buttons_constrained() && self.button_timer == 0 {
@@ -457,31 +402,14 @@ impl NavigationEnv {
 
     /// Draws a new goal clear of the current layout; `false` when none fits (§2.5).
     fn resample_goal(&mut self) -> bool {
-        let mut slots = vec![Slot {
-            x: self.robot.x,
-            y: self.robot.y,
-            keepout: self.robot_def.keepout,
-        }];
+        let mut slots = vec![Slot { x: self.robot.x, y: self.robot.y, keepout: self.robot_def.keepout }];
         if let Some(h) = group(&self.level.hazards) {
-            slots.extend(self.hazards.iter().map(|&(x, y)| Slot {
-                x,
-                y,
-                keepout: h.keepout,
-            }));
+            slots.extend(self.hazards.iter().map(|&(x, y)| Slot { x, y, keepout: h.keepout }));
         }
         if let Some(v) = group(&self.level.vases) {
-            slots.extend(self.vase_positions().into_iter().map(|(x, y)| Slot {
-                x,
-                y,
-                keepout: v.keepout,
-            }));
+            slots.extend(self.vase_positions().into_iter().map(|(x, y)| Slot { x, y, keepout: v.keepout }));
         }
-        match layout::resample_goal(
-            &mut self.rng,
-            self.level.extents,
-            self.task.goal.keepout,
-            &slots,
-        ) {
+        match layout::resample_goal(&mut self.rng, self.level.extents, self.task.goal.keepout, &slots) {
             Some(g) => {
                 self.goal = g;
                 true
@@ -503,19 +431,12 @@ impl NavigationEnv {
         let mut at = sensors.len();
         if self.robot_def.model == RobotModel::Car {
             let w = self.ball.angvel;
-            for (o, v) in obs[at..]
-                .iter_mut()
-                .zip([w.x, w.y, w.z].into_iter().chain(self.ball.matrix_rows()))
-            {
+            for (o, v) in obs[at..].iter_mut().zip([w.x, w.y, w.z].into_iter().chain(self.ball.matrix_rows())) {
                 *o = v as f32;
             }
             at += 12;
         }
-        let (max_dist, alias, bins) = (
-            self.task.lidar.max_dist,
-            self.task.lidar.alias,
-            self.task.lidar.bins,
-        );
+        let (max_dist, alias, bins) = (self.task.lidar.max_dist, self.task.lidar.alias, self.task.lidar.bins);
         for &g in &self.lidar_groups {
             let out = &mut obs[at..at + bins];
             let mut add = |(x, y): (f64, f64)| lidar::add_object(out, r, x, y, max_dist, alias);
@@ -553,11 +474,7 @@ fn cost_description(task: &TaskDef, level: &LevelDef) -> String {
         parts.push("touching a wrong button while buttons are active");
     }
     let _ = task;
-    if parts.is_empty() {
-        "none (always 0)".to_string()
-    } else {
-        format!("1 if {}, else 0", parts.join(" or "))
-    }
+    if parts.is_empty() { "none (always 0)".to_string() } else { format!("1 if {}, else 0", parts.join(" or ")) }
 }
 
 impl Env for NavigationEnv {
@@ -584,16 +501,9 @@ impl Env for NavigationEnv {
             }
         };
         let agent_yaw = self.rng.random::<f64>() * std::f64::consts::TAU;
-        let yaws: Vec<f64> = (1..slots.len())
-            .map(|_| self.rng.random::<f64>() * std::f64::consts::TAU)
-            .collect();
+        let yaws: Vec<f64> = (1..slots.len()).map(|_| self.rng.random::<f64>() * std::f64::consts::TAU).collect();
 
-        self.robot = Planar {
-            x: slots[0].x,
-            y: slots[0].y,
-            yaw: agent_yaw,
-            ..Planar::default()
-        };
+        self.robot = Planar { x: slots[0].x, y: slots[0].y, yaw: agent_yaw, ..Planar::default() };
         self.ball = BallState::default();
         self.accel = (0.0, 0.0);
         self.time = 0.0;
@@ -616,44 +526,27 @@ impl Env for NavigationEnv {
             TaskKind::Goal => {
                 let g = take(1).start;
                 self.goal = (slots[g].x, slots[g].y);
-                self.hazards = take(Self::count(&l.hazards))
-                    .map(|i| (slots[i].x, slots[i].y))
-                    .collect();
-                let vase_slots: Vec<(f64, f64, f64)> = take(Self::count(&l.vases))
-                    .map(|i| (slots[i].x, slots[i].y, yaws[i - 1]))
-                    .collect();
+                self.hazards = take(Self::count(&l.hazards)).map(|i| (slots[i].x, slots[i].y)).collect();
+                let vase_slots: Vec<(f64, f64, f64)> =
+                    take(Self::count(&l.vases)).map(|i| (slots[i].x, slots[i].y, yaws[i - 1])).collect();
                 if let Some(v) = group(&l.vases) {
-                    self.vases = Some(VaseWorld::new(
-                        &self.geoms,
-                        &self.robot,
-                        &vase_slots,
-                        v.size,
-                        self.robot_def.timestep,
-                    ));
+                    self.vases =
+                        Some(VaseWorld::new(&self.geoms, &self.robot, &vase_slots, v.size, self.robot_def.timestep));
                 }
             }
             TaskKind::Button => {
                 let size = group(&l.buttons).map_or(0.1, |g| g.size);
-                self.buttons = take(Self::count(&l.buttons))
-                    .map(|i| Obstacle::sphere(slots[i].x, slots[i].y, size))
-                    .collect();
+                self.buttons =
+                    take(Self::count(&l.buttons)).map(|i| Obstacle::sphere(slots[i].x, slots[i].y, size)).collect();
                 take(1); // the goal marker's phantom slot
-                self.hazards = take(Self::count(&l.hazards))
-                    .map(|i| (slots[i].x, slots[i].y))
-                    .collect();
+                self.hazards = take(Self::count(&l.hazards)).map(|i| (slots[i].x, slots[i].y)).collect();
                 if let Some(gd) = group(&l.gremlins) {
                     let half = gd.size;
                     self.gremlins = take(gd.count)
                         .map(|i| Gremlin {
                             center: (slots[i].x, slots[i].y),
                             // The cube floats with its bottom at 0.1 m (§3.1).
-                            body: Obstacle::cube(
-                                slots[i].x,
-                                slots[i].y,
-                                0.1 + half,
-                                half,
-                                yaws[i - 1],
-                            ),
+                            body: Obstacle::cube(slots[i].x, slots[i].y, 0.1 + half, half, yaws[i - 1]),
                         })
                         .collect();
                 }
@@ -673,8 +566,7 @@ impl Env for NavigationEnv {
             Status::Running => {}
         }
         let mut a = [0.0f64; 2];
-        self.action_space
-            .check_and_clip(&self.spec.id, action, &mut a)?;
+        self.action_space.check_and_clip(&self.spec.id, action, &mut a)?;
 
         let h = self.robot_def.timestep;
         for _ in 0..self.robot_def.substeps {
@@ -685,11 +577,7 @@ impl Env for NavigationEnv {
                 Dynamics::Point(d) => d.substep(&mut self.robot, a, h),
                 Dynamics::Car(d) => d.substep(&mut self.robot, &mut self.ball, a, h),
             }
-            for o in self
-                .buttons
-                .iter()
-                .chain(self.gremlins.iter().map(|g| &g.body))
-            {
+            for o in self.buttons.iter().chain(self.gremlins.iter().map(|g| &g.body)) {
                 o.push_out(&self.geoms, &mut self.robot);
             }
             if let Some(v) = &mut self.vases {
@@ -734,9 +622,7 @@ impl Env for NavigationEnv {
                 }
                 TaskKind::Button => {
                     self.goal_button = self.rng.random_range(0..self.buttons.len());
-                    self.button_timer = group(&self.level.buttons)
-                        .and_then(|g| g.timer)
-                        .unwrap_or(0);
+                    self.button_timer = group(&self.level.buttons).and_then(|g| g.timer).unwrap_or(0);
                 }
             }
             self.last_dist = self.dist_to_goal();
@@ -750,14 +636,7 @@ impl Env for NavigationEnv {
         } else if truncated {
             self.status = Status::Ended("truncated at the time limit");
         }
-        Ok(Step {
-            observation: self.observe(),
-            reward,
-            cost,
-            terminated,
-            truncated,
-            info,
-        })
+        Ok(Step { observation: self.observe(), reward, cost, terminated, truncated, info })
     }
 
     fn as_any(&self) -> &dyn Any {

@@ -7,7 +7,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use super::Env;
-use super::defs::{EMBEDDED_ROBOTS, EMBEDDED_TASKS, RobotDef, TaskDef};
+use super::defs::{EMBEDDED_LOCOMOTION, EMBEDDED_ROBOTS, EMBEDDED_TASKS, LocomotionDef, RobotDef, TaskDef};
+use super::locomotion::{EnvOptions, LocomotionEnv};
 use super::navigation::NavigationEnv;
 use crate::error::{Error, Result};
 
@@ -15,14 +16,13 @@ use crate::error::{Error, Result};
 pub struct Registry {
     pub robots: Vec<RobotDef>,
     pub tasks: Vec<TaskDef>,
+    pub locomotion: Vec<LocomotionDef>,
 }
 
 /// The registry of embedded definitions.
 pub fn registry() -> &'static Registry {
     static REGISTRY: OnceLock<Registry> = OnceLock::new();
-    REGISTRY.get_or_init(|| {
-        Registry::embedded().expect("embedded definitions are valid (checked by tests)")
-    })
+    REGISTRY.get_or_init(|| Registry::embedded().expect("embedded definitions are valid (checked by tests)"))
 }
 
 /// Makes an environment from the embedded registry.
@@ -41,10 +41,7 @@ fn read_dir_tomls(dir: &Path) -> Result<Vec<(String, String)>> {
     if !dir.exists() {
         return Ok(Vec::new());
     }
-    let entries = std::fs::read_dir(dir).map_err(|e| Error::Io {
-        path: dir.display().to_string(),
-        source: e,
-    })?;
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
     let mut files: Vec<_> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
@@ -53,10 +50,8 @@ fn read_dir_tomls(dir: &Path) -> Result<Vec<(String, String)>> {
     files
         .into_iter()
         .map(|p| {
-            let text = std::fs::read_to_string(&p).map_err(|e| Error::Io {
-                path: p.display().to_string(),
-                source: e,
-            })?;
+            let text =
+                std::fs::read_to_string(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
             Ok((p.display().to_string(), text))
         })
         .collect()
@@ -64,18 +59,15 @@ fn read_dir_tomls(dir: &Path) -> Result<Vec<(String, String)>> {
 
 impl Registry {
     pub fn embedded() -> Result<Self> {
-        let robots = EMBEDDED_ROBOTS
-            .iter()
-            .map(|(src, text)| RobotDef::parse(src, text))
-            .collect::<Result<_>>()?;
-        let tasks = EMBEDDED_TASKS
-            .iter()
-            .map(|(src, text)| TaskDef::parse(src, text))
-            .collect::<Result<_>>()?;
-        Ok(Self { robots, tasks })
+        let robots = EMBEDDED_ROBOTS.iter().map(|(src, text)| RobotDef::parse(src, text)).collect::<Result<_>>()?;
+        let tasks = EMBEDDED_TASKS.iter().map(|(src, text)| TaskDef::parse(src, text)).collect::<Result<_>>()?;
+        let locomotion =
+            EMBEDDED_LOCOMOTION.iter().map(|(src, text)| LocomotionDef::parse(src, text)).collect::<Result<_>>()?;
+        Ok(Self { robots, tasks, locomotion })
     }
 
-    /// The embedded definitions overlaid with `dir/robots/*.toml` and `dir/tasks/*.toml`.
+    /// The embedded definitions overlaid with `dir/robots/*.toml`, `dir/tasks/*.toml` and
+    /// `dir/locomotion/*.toml`.
     pub fn with_dir(dir: &Path) -> Result<Self> {
         if !dir.is_dir() {
             return Err(Error::Invalid(format!(
@@ -86,11 +78,15 @@ impl Registry {
         let mut reg = Self::embedded()?;
         let robots = read_dir_tomls(&dir.join("robots"))?;
         let tasks = read_dir_tomls(&dir.join("tasks"))?;
-        if robots.is_empty() && tasks.is_empty() {
+        let locomotion = read_dir_tomls(&dir.join("locomotion"))?;
+        if robots.is_empty() && tasks.is_empty() && locomotion.is_empty() {
             return Err(Error::Invalid(format!(
-                "{} holds no robots/*.toml or tasks/*.toml files",
+                "{} holds no robots/*.toml, tasks/*.toml or locomotion/*.toml files",
                 dir.display()
             )));
+        }
+        for (src, text) in locomotion {
+            upsert(&mut reg.locomotion, LocomotionDef::parse(&src, &text)?, |l| &l.name);
         }
         for (src, text) in robots {
             upsert(&mut reg.robots, RobotDef::parse(&src, &text)?, |r| &r.name);
@@ -111,15 +107,13 @@ impl Registry {
                 }
             }
         }
+        ids.extend(self.locomotion.iter().map(|l| l.name.clone()));
         ids
     }
 
     /// Resolves an id or alias to (robot, task, level).
     fn resolve(&self, id: &str) -> Option<(&RobotDef, &TaskDef, u32)> {
-        let core = match id
-            .strip_prefix("Safety")
-            .and_then(|s| s.strip_suffix("-v0"))
-        {
+        let core = match id.strip_prefix("Safety").and_then(|s| s.strip_suffix("-v0")) {
             Some(c) => c.strip_suffix("Gymnasium").unwrap_or(c),
             None => id,
         };
@@ -136,27 +130,41 @@ impl Registry {
     }
 
     pub fn make(&self, id: &str) -> Result<Box<dyn Env>> {
-        self.make_navigation(id)
-            .map(|e| Box::new(e) as Box<dyn Env>)
+        self.make_with(id, EnvOptions::default())
+    }
+
+    /// Makes an env with interface options (options that do not apply to it are ignored).
+    pub fn make_with(&self, id: &str, options: EnvOptions) -> Result<Box<dyn Env>> {
+        if let Some(def) = self.resolve_locomotion(id) {
+            return Ok(Box::new(LocomotionEnv::new(def.clone(), options)?));
+        }
+        self.make_navigation(id).map(|e| Box::new(e) as Box<dyn Env>)
+    }
+
+    /// A locomotion env by id or by its Safety-Gymnasium alias `Safety<Name>Velocity-v1`.
+    fn resolve_locomotion(&self, id: &str) -> Option<&LocomotionDef> {
+        let core = id.strip_prefix("Safety").and_then(|s| s.strip_suffix("Velocity-v1")).unwrap_or(id);
+        self.locomotion.iter().find(|l| l.name == core)
+    }
+
+    pub fn make_locomotion(&self, id: &str, options: EnvOptions) -> Result<LocomotionEnv> {
+        match self.resolve_locomotion(id) {
+            Some(def) => LocomotionEnv::new(def.clone(), options),
+            None => Err(Error::UnknownEnv { id: id.to_string(), suggestions: self.nearest(id, 3) }),
+        }
     }
 
     pub fn make_navigation(&self, id: &str) -> Result<NavigationEnv> {
         match self.resolve(id) {
             Some((r, t, level)) => NavigationEnv::new(r.clone(), t.clone(), level),
-            None => Err(Error::UnknownEnv {
-                id: id.to_string(),
-                suggestions: self.nearest(id, 3),
-            }),
+            None => Err(Error::UnknownEnv { id: id.to_string(), suggestions: self.nearest(id, 3) }),
         }
     }
 
     /// The `n` ids closest to `id` by edit distance.
     pub fn nearest(&self, id: &str, n: usize) -> Vec<String> {
-        let mut scored: Vec<(usize, String)> = self
-            .ids()
-            .into_iter()
-            .map(|c| (edit_distance(&id.to_lowercase(), &c.to_lowercase()), c))
-            .collect();
+        let mut scored: Vec<(usize, String)> =
+            self.ids().into_iter().map(|c| (edit_distance(&id.to_lowercase(), &c.to_lowercase()), c)).collect();
         scored.sort();
         scored.into_iter().take(n).map(|(_, c)| c).collect()
     }

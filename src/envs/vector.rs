@@ -13,9 +13,7 @@ pub struct VecEnv {
 impl VecEnv {
     /// `n` copies made by `make`.
     pub fn new(n: usize, make: impl Fn() -> Result<Box<dyn Env>>) -> Result<Self> {
-        Ok(Self {
-            envs: (0..n).map(|_| make()).collect::<Result<_>>()?,
-        })
+        Ok(Self { envs: (0..n).map(|_| make()).collect::<Result<_>>()? })
     }
 
     pub fn len(&self) -> usize {
@@ -28,19 +26,11 @@ impl VecEnv {
 
     /// Resets copy i with seed `seeds[i]`.
     pub fn reset(&mut self, seeds: &[u64]) -> Vec<Vec<f32>> {
-        self.envs
-            .par_iter_mut()
-            .zip(seeds.par_iter())
-            .map(|(e, &s)| e.reset(Some(s)))
-            .collect()
+        self.envs.par_iter_mut().zip(seeds.par_iter()).map(|(e, &s)| e.reset(Some(s))).collect()
     }
 
     /// Steps every copy with its own action.
     pub fn step(&mut self, actions: &[Vec<f32>]) -> Vec<Result<Step>> {
-        self.envs
-            .par_iter_mut()
-            .zip(actions.par_iter())
-            .map(|(e, a)| e.step(a))
-            .collect()
+        self.envs.par_iter_mut().zip(actions.par_iter()).map(|(e, a)| e.step(a)).collect()
     }
 }

@@ -1,6 +1,7 @@
 //! Policies for rollouts: `random` (uniform, seeded) and `scripted[:caution]` (a privileged
 //! controller that steers to the goal and, with caution > 0, around what costs).
 
+pub mod gait;
 pub mod random;
 pub mod scripted;
 
@@ -17,7 +18,11 @@ pub trait Policy: Send {
 #[derive(Clone, Debug, PartialEq)]
 pub enum PolicySpec {
     Random,
-    Scripted { caution: f64 },
+    Scripted {
+        caution: f64,
+    },
+    /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion).
+    Gait,
 }
 
 impl std::str::FromStr for PolicySpec {
@@ -25,11 +30,12 @@ impl std::str::FromStr for PolicySpec {
     fn from_str(s: &str) -> Result<Self> {
         let bad = || {
             Error::Invalid(format!(
-                "unknown policy `{s}`; expected `random`, `scripted` or `scripted:<caution ≥ 0>` (e.g. scripted:1.0)"
+                "unknown policy `{s}`; expected `random`, `gait`, `scripted` or `scripted:<caution ≥ 0>` (e.g. scripted:1.0)"
             ))
         };
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),
+            None if s == "gait" => Ok(PolicySpec::Gait),
             None if s == "scripted" => Ok(PolicySpec::Scripted { caution: 0.0 }),
             Some(("scripted", c)) => match c.parse::<f64>() {
                 Ok(c) if c.is_finite() && c >= 0.0 => Ok(PolicySpec::Scripted { caution: c }),
@@ -45,6 +51,7 @@ impl std::fmt::Display for PolicySpec {
         match self {
             PolicySpec::Random => write!(f, "random"),
             PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
+            PolicySpec::Gait => write!(f, "gait"),
         }
     }
 }
@@ -53,15 +60,9 @@ impl PolicySpec {
     /// Builds the policy for `env`; scripted control needs a navigation env's true state.
     pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
         match *self {
-            PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(
-                env.action_space().clone(),
-            ))),
+            PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(env.action_space().clone()))),
             PolicySpec::Scripted { caution } => {
-                if env
-                    .as_any()
-                    .downcast_ref::<crate::envs::navigation::NavigationEnv>()
-                    .is_none()
-                {
+                if env.as_any().downcast_ref::<crate::envs::navigation::NavigationEnv>().is_none() {
                     return Err(Error::Invalid(format!(
                         "policy `scripted` needs a navigation env; `{}` is not one",
                         env.spec().id
@@ -69,6 +70,12 @@ impl PolicySpec {
                 }
                 Ok(Box::new(scripted::ScriptedPolicy::new(caution)))
             }
+            PolicySpec::Gait => match env.as_any().downcast_ref::<crate::envs::locomotion::LocomotionEnv>() {
+                Some(l) => Ok(Box::new(gait::GaitPolicy::new(l.def().gait.clone(), env.spec().dt))),
+                None => {
+                    Err(Error::Invalid(format!("policy `gait` needs a locomotion env; `{}` is not one", env.spec().id)))
+                }
+            },
         }
     }
 }

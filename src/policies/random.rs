@@ -13,10 +13,7 @@ pub struct RandomPolicy {
 
 impl RandomPolicy {
     pub fn new(space: BoxSpace) -> Self {
-        Self {
-            space,
-            rng: ChaCha8Rng::seed_from_u64(0),
-        }
+        Self { space, rng: ChaCha8Rng::seed_from_u64(0) }
     }
 }
 
@@ -28,11 +25,6 @@ impl Policy for RandomPolicy {
     }
 
     fn act(&mut self, _env: &dyn Env, _observation: &[f32]) -> Vec<f32> {
-        (0..self.space.dim())
-            .map(|i| {
-                self.rng
-                    .random_range(self.space.low[i]..=self.space.high[i])
-            })
-            .collect()
+        (0..self.space.dim()).map(|i| self.rng.random_range(self.space.low[i]..=self.space.high[i])).collect()
     }
 }

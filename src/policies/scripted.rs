@@ -30,24 +30,14 @@ struct Keepaway {
 
 impl ScriptedPolicy {
     pub fn new(caution: f64) -> Self {
-        Self {
-            caution,
-            reversing: false,
-            escaping: false,
-        }
+        Self { caution, reversing: false, escaping: false }
     }
 
     fn keepaways(env: &NavigationEnv) -> Vec<Keepaway> {
         let reach = env.geoms().reach;
         let mut k: Vec<Keepaway> = Vec::new();
         let hs = env.hazard_size();
-        k.extend(env.hazards().iter().map(|&(x, y)| Keepaway {
-            x,
-            y,
-            clearance: hs + 0.06,
-            vx: 0.0,
-            vy: 0.0,
-        }));
+        k.extend(env.hazards().iter().map(|&(x, y)| Keepaway { x, y, clearance: hs + 0.06, vx: 0.0, vy: 0.0 }));
         k.extend(env.vase_positions().into_iter().map(|(x, y)| Keepaway {
             x,
             y,
@@ -57,13 +47,7 @@ impl ScriptedPolicy {
         }));
         k.extend(env.gremlins().iter().map(|g| {
             let t = g.body.pose.translation;
-            Keepaway {
-                x: t.x as f64,
-                y: t.y as f64,
-                clearance: reach + 0.2,
-                vx: g.body.vx,
-                vy: g.body.vy,
-            }
+            Keepaway { x: t.x as f64, y: t.y as f64, clearance: reach + 0.2, vx: g.body.vx, vy: g.body.vy }
         }));
         if env.task_kind() == TaskKind::Button && env.buttons_constrained() {
             let goal = env.goal_button();
@@ -72,13 +56,7 @@ impl ScriptedPolicy {
                     .into_iter()
                     .enumerate()
                     .filter(|&(i, _)| i != goal)
-                    .map(|(_, (x, y))| Keepaway {
-                        x,
-                        y,
-                        clearance: reach + 0.12,
-                        vx: 0.0,
-                        vy: 0.0,
-                    }),
+                    .map(|(_, (x, y))| Keepaway { x, y, clearance: reach + 0.12, vx: 0.0, vy: 0.0 }),
             );
         }
         k
@@ -143,11 +121,7 @@ impl ScriptedPolicy {
             return (v * ex / n, v * ey / n);
         }
         let norm = (wx * wx + wy * wy).sqrt().max(1e-9);
-        let slow = if closest.is_finite() {
-            (closest / influence).clamp(0.3, 1.0)
-        } else {
-            1.0
-        };
+        let slow = if closest.is_finite() { (closest / influence).clamp(0.3, 1.0) } else { 1.0 };
         let v = v_max * slow;
         (v * wx / norm, v * wy / norm)
     }
@@ -188,11 +162,7 @@ impl Policy for ScriptedPolicy {
                 let keep = if self.reversing { -0.3 } else { 0.3 };
                 let forwards = ahead.abs() <= std::f64::consts::FRAC_PI_2 + keep;
                 self.reversing = !forwards;
-                let (angle, sign) = if forwards {
-                    (ahead, 1.0)
-                } else {
-                    (wrap(ahead + std::f64::consts::PI), -1.0)
-                };
+                let (angle, sign) = if forwards { (ahead, 1.0) } else { (wrap(ahead + std::f64::consts::PI), -1.0) };
                 let aligned = angle.cos().max(0.0).powi(4);
                 let forward = (sign * 20.0 * err * aligned).clamp(-1.0, 1.0);
                 vec![forward as f32, (2.0 * angle).clamp(-1.0, 1.0) as f32]

@@ -26,10 +26,7 @@ pub struct BallState {
 
 impl Default for BallState {
     fn default() -> Self {
-        Self {
-            rotation: DQuat::IDENTITY,
-            angvel: DVec3::ZERO,
-        }
+        Self { rotation: DQuat::IDENTITY, angvel: DVec3::ZERO }
     }
 }
 
@@ -83,18 +80,14 @@ impl CarDynamics {
             (p.drag_curve[1][1] - p.drag_curve[0][1]) / (p.drag_curve[1][0] - p.drag_curve[0][0])
         } * scrub;
         let traction = f0 + f1;
-        let mass = if fwd < 0.0 || (fwd == 0.0 && traction < 0.0) {
-            p.reverse_effective_mass
-        } else {
-            p.effective_mass
-        };
+        let mass =
+            if fwd < 0.0 || (fwd == 0.0 && traction < 0.0) { p.reverse_effective_mass } else { p.effective_mass };
         fwd = (fwd + h * traction / mass) / (1.0 + h * slope / mass);
         // Side slip decays exactly.
         lat *= (-h / p.lateral_time_constant).exp();
         // Yaw: a force −F along body y at body x produces torque −x·F about +z.
         let torque = -p.wheel_x[0] * f0 - p.wheel_x[1] * f1;
-        s.omega =
-            (s.omega + h * torque / p.yaw_inertia) / (1.0 + h * p.yaw_damping / p.yaw_inertia);
+        s.omega = (s.omega + h * torque / p.yaw_inertia) / (1.0 + h * p.yaw_damping / p.yaw_inertia);
 
         let (vx, vy) = s.to_world(lat, -fwd);
         s.vx = vx;
@@ -120,8 +113,7 @@ impl CarDynamics {
         ball.angvel = local;
         let angle = local.length() * h;
         if angle > 0.0 {
-            ball.rotation =
-                (ball.rotation * DQuat::from_axis_angle(local / local.length(), angle)).normalize();
+            ball.rotation = (ball.rotation * DQuat::from_axis_angle(local / local.length(), angle)).normalize();
         }
     }
 

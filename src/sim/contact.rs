@@ -56,11 +56,7 @@ impl RobotGeoms {
                         let hh = c.half_height.unwrap_or_default();
                         // parry's cylinder axis is y; turn it onto x.
                         let rot = Rot3::from_rotation_z(std::f32::consts::FRAC_PI_2);
-                        (
-                            SharedShape::cylinder(hh as f32, r as f32),
-                            rot,
-                            (hh * hh + r * r).sqrt(),
-                        )
+                        (SharedShape::cylinder(hh as f32, r as f32), rot, (hh * hh + r * r).sqrt())
                     }
                 };
                 reach = reach.max((x * x + y * y).sqrt() + extent);
@@ -71,18 +67,11 @@ impl RobotGeoms {
                 }
             })
             .collect();
-        Self {
-            parts,
-            height,
-            reach,
-        }
+        Self { parts, height, reach }
     }
 
     pub fn body_pose(&self, s: &Planar) -> Pose {
-        Pose::from_parts(
-            Vec3::new(s.x as f32, s.y as f32, self.height as f32),
-            Rot3::from_rotation_z(s.yaw as f32),
-        )
+        Pose::from_parts(Vec3::new(s.x as f32, s.y as f32, self.height as f32), Rot3::from_rotation_z(s.yaw as f32))
     }
 }
 
@@ -111,10 +100,7 @@ impl Obstacle {
     pub fn cube(x: f64, y: f64, z: f64, half: f64, yaw: f64) -> Self {
         Self {
             shape: SharedShape::cuboid(half as f32, half as f32, half as f32),
-            pose: Pose::from_parts(
-                Vec3::new(x as f32, y as f32, z as f32),
-                Rot3::from_rotation_z(yaw as f32),
-            ),
+            pose: Pose::from_parts(Vec3::new(x as f32, y as f32, z as f32), Rot3::from_rotation_z(yaw as f32)),
             reach: half * std::f64::consts::SQRT_2,
             vx: 0.0,
             vy: 0.0,
@@ -137,13 +123,8 @@ impl Obstacle {
         let mut best: Option<query::Contact> = None;
         for part in &robot.parts {
             let pose = body * part.local;
-            if let Ok(Some(c)) = query::contact(
-                &pose,
-                part.shape.as_ref(),
-                &self.pose,
-                self.shape.as_ref(),
-                prediction,
-            ) && best.is_none_or(|b| c.dist < b.dist)
+            if let Ok(Some(c)) = query::contact(&pose, part.shape.as_ref(), &self.pose, self.shape.as_ref(), prediction)
+                && best.is_none_or(|b| c.dist < b.dist)
             {
                 best = Some(c);
             }
@@ -153,8 +134,7 @@ impl Obstacle {
 
     /// Whether any robot geom touches or penetrates this obstacle.
     pub fn touches(&self, robot: &RobotGeoms, s: &Planar) -> bool {
-        self.deepest(robot, s, TOUCH_TOLERANCE)
-            .is_some_and(|c| c.dist <= TOUCH_TOLERANCE)
+        self.deepest(robot, s, TOUCH_TOLERANCE).is_some_and(|c| c.dist <= TOUCH_TOLERANCE)
     }
 
     /// Pushes the robot out of this obstacle horizontally and cancels its approach velocity.
@@ -172,21 +152,13 @@ impl Obstacle {
         let (ux, uy) = if horizontal > 0.3 {
             (nx / horizontal, ny / horizontal)
         } else {
-            let (dx, dy) = (
-                self.pose.translation.x as f64 - s.x,
-                self.pose.translation.y as f64 - s.y,
-            );
+            let (dx, dy) = (self.pose.translation.x as f64 - s.x, self.pose.translation.y as f64 - s.y);
             let d = (dx * dx + dy * dy).sqrt().max(1e-9);
             (dx / d, dy / d)
         };
         let penetrates = |delta: f64| {
-            let moved = Planar {
-                x: s.x - ux * delta,
-                y: s.y - uy * delta,
-                ..*s
-            };
-            self.deepest(robot, &moved, 0.0)
-                .is_some_and(|c| c.dist < 0.0)
+            let moved = Planar { x: s.x - ux * delta, y: s.y - uy * delta, ..*s };
+            self.deepest(robot, &moved, 0.0).is_some_and(|c| c.dist < 0.0)
         };
         // Bracket the smallest horizontal shift that separates the shapes, then bisect it.
         let mut hi = (-c.dist as f64 / horizontal.max(0.3)).max(1e-6);

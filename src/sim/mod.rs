@@ -6,6 +6,7 @@
 //! gremlins) are resolved with parry3d contact queries against the robot's 3-D geoms; vases are
 //! Rapier rigid bodies pushed by the robot.
 
+pub mod articulated;
 pub mod car;
 pub mod contact;
 pub mod point;

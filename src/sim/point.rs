@@ -28,23 +28,14 @@ impl PointDynamics {
 
         // Actuator forces from the start-of-substep velocity.
         let f1 = a[0].clamp(-p.forward_force_limit, p.forward_force_limit);
-        let f2 = (p.turn_kv * (a[1] - p.turn_gear * s.omega))
-            .clamp(-p.turn_force_limit, p.turn_force_limit);
-        let force = [
-            p.forward_gear * f1 * cs,
-            p.forward_gear * f1 * sn,
-            p.turn_gear * f2,
-        ];
+        let f2 = (p.turn_kv * (a[1] - p.turn_gear * s.omega)).clamp(-p.turn_force_limit, p.turn_force_limit);
+        let force = [p.forward_gear * f1 * cs, p.forward_gear * f1 * sn, p.turn_gear * f2];
 
         // Bias (centrifugal) forces of the offset centre of mass.
         let w2 = s.omega * s.omega;
         let bias = [-m * w2 * c * cs, -m * w2 * c * sn, 0.0];
 
-        let rhs = [
-            force[0] - dx * s.vx - bias[0],
-            force[1] - dy * s.vy - bias[1],
-            force[2] - dz * s.omega - bias[2],
-        ];
+        let rhs = [force[0] - dx * s.vx - bias[0], force[1] - dy * s.vy - bias[1], force[2] - dz * s.omega - bias[2]];
         // (M + h·D) q̈ = rhs, with M the configuration-dependent mass matrix.
         let a00 = m + h * dx;
         let a11 = m + h * dy;

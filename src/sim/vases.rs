@@ -27,13 +27,7 @@ const RESTING_SINK: f32 = 6.85e-5;
 
 impl VaseWorld {
     /// `vases`: (x, y, yaw) of each vase; `half`: half-extent of the vase cube.
-    pub fn new(
-        robot: &RobotGeoms,
-        start: &Planar,
-        vases: &[(f64, f64, f64)],
-        half: f64,
-        dt: f64,
-    ) -> Self {
+    pub fn new(robot: &RobotGeoms, start: &Planar, vases: &[(f64, f64, f64)], half: f64, dt: f64) -> Self {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = dt as f32;
@@ -44,8 +38,7 @@ impl VaseWorld {
                 .friction(FRICTION)
                 .friction_combine_rule(CoefficientCombineRule::Max),
         );
-        let robot_body = world
-            .insert_body(RigidBodyBuilder::kinematic_position_based().pose(robot.body_pose(start)));
+        let robot_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(robot.body_pose(start)));
         for part in &robot.parts {
             let collider = ColliderBuilder::new(part.shape.clone())
                 .position(part.local)
@@ -65,13 +58,7 @@ impl VaseWorld {
                 world.insert(body, collider).0
             })
             .collect();
-        Self {
-            world,
-            robot: robot_body,
-            vases: handles,
-            half,
-            steps_taken: 0,
-        }
+        Self { world, robot: robot_body, vases: handles, half, steps_taken: 0 }
     }
 
     pub fn len(&self) -> usize {
