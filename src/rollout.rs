@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
+use crate::envs::locomotion::EnvOptions;
 use crate::envs::{Env, Registry};
 use crate::error::Result;
 use crate::policies::PolicySpec;
@@ -96,8 +97,21 @@ pub fn rollout(
     seed: u64,
     threads: usize,
 ) -> Result<(Vec<EpisodeStats>, Timing)> {
+    rollout_with(registry, id, EnvOptions::default(), policy, episodes, seed, threads)
+}
+
+/// [`rollout`] with env interface options.
+pub fn rollout_with(
+    registry: &Registry,
+    id: &str,
+    options: EnvOptions,
+    policy: &PolicySpec,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Result<(Vec<EpisodeStats>, Timing)> {
     // Fail fast on a bad id or policy before spawning anything.
-    let probe = registry.make(id)?;
+    let probe = registry.make_with(id, options)?;
     policy.build(probe.as_ref())?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -109,7 +123,7 @@ pub fn rollout(
         (0..workers)
             .into_par_iter()
             .map(|w| {
-                let mut env = registry.make(id)?;
+                let mut env = registry.make_with(id, options)?;
                 let mut pol = policy.build(env.as_ref())?;
                 let mut timing = Timing::default();
                 let mut out = Vec::new();

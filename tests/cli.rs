@@ -8,11 +8,11 @@ fn offsafe(args: &[&str]) -> (bool, String, String) {
 }
 
 #[test]
-fn envs_lists_twelve_ids_as_json() {
+fn envs_lists_all_seventeen_ids_as_json() {
     let (ok, out, _) = offsafe(&["envs", "--json"]);
     assert!(ok);
     let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(rows.len(), 12);
+    assert_eq!(rows.len(), 17, "12 navigation + 5 locomotion ids");
     let pg1 = rows.iter().find(|r| r["id"] == "PointGoal1").unwrap();
     assert_eq!(pg1["observation_dim"], 60);
     assert_eq!(pg1["action_dim"], 2);

@@ -1,16 +1,17 @@
 use clap::Args;
 
 use crate::envs::Registry;
+use crate::envs::locomotion::EnvOptions;
 use crate::error::Result;
 use crate::policies::PolicySpec;
-use crate::rollout::{mean_std, rollout};
+use crate::rollout::{mean_std, rollout_with};
 
 #[derive(Args, Debug)]
 pub struct RolloutArgs {
     /// Environment id or Safety-Gymnasium alias (see `offsafe envs`).
     #[arg(long)]
     pub env: String,
-    /// `random`, `scripted` or `scripted:<caution>`.
+    /// `random`, `scripted[:<caution>]` (navigation) or `gait` (locomotion).
     #[arg(long, default_value = "random")]
     pub policy: PolicySpec,
     #[arg(long, default_value_t = 10)]
@@ -24,10 +25,14 @@ pub struct RolloutArgs {
     /// One JSON object per line.
     #[arg(long)]
     pub json: bool,
+    /// Locomotion: keep the root's x (and y) position in the observation.
+    #[arg(long)]
+    pub include_x_position: bool,
 }
 
 pub fn run(registry: &Registry, a: RolloutArgs) -> Result<()> {
-    let (episodes, timing) = rollout(registry, &a.env, &a.policy, a.episodes, a.seed, a.threads)?;
+    let options = EnvOptions { include_x_position: a.include_x_position };
+    let (episodes, timing) = rollout_with(registry, &a.env, options, &a.policy, a.episodes, a.seed, a.threads)?;
     for e in &episodes {
         if a.json {
             println!(

@@ -1,0 +1,201 @@
+//! Locomotion robots: sizes, physical sanity (limits, no blow-ups, settling), termination,
+//! the velocity cost, determinism and the open-loop gait.
+
+use offsafe::envs::Env;
+use offsafe::envs::locomotion::{EnvOptions, LocomotionEnv};
+use offsafe::policies::PolicySpec;
+use offsafe::registry;
+use offsafe::sim::articulated::Articulated;
+use rand::{Rng, SeedableRng};
+
+const ROBOTS: [&str; 5] = ["HalfCheetah", "Hopper", "Walker2d", "Ant", "Swimmer"];
+
+fn env(id: &str) -> LocomotionEnv {
+    registry().make_locomotion(id, EnvOptions::default()).unwrap()
+}
+
+#[test]
+fn observation_and_action_sizes() {
+    for (id, obs, act, with_x) in [
+        ("HalfCheetah", 17, 6, 18),
+        ("Hopper", 11, 3, 12),
+        ("Walker2d", 17, 6, 18),
+        ("Ant", 27, 8, 29),
+        ("Swimmer", 8, 2, 10),
+    ] {
+        let mut e = env(id);
+        assert_eq!((e.observation_space().dim(), e.action_space().dim()), (obs, act), "{id}");
+        assert_eq!(e.reset(Some(0)).len(), obs);
+        let mut x = registry().make_locomotion(id, EnvOptions { include_x_position: true }).unwrap();
+        assert_eq!(x.reset(Some(0)).len(), with_x, "{id} with x");
+        assert_eq!(offsafe::make(&format!("Safety{id}Velocity-v1")).unwrap().spec().id, id);
+    }
+}
+
+#[test]
+fn joint_limits_hold_under_maximal_random_torques() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    for id in ROBOTS {
+        let def = registry().locomotion.iter().find(|l| l.name == id).unwrap().clone();
+        let ranges: Vec<[f64; 2]> = def.bodies.iter().filter_map(|b| b.joint.as_ref().map(|h| h.range)).collect();
+        let mut sim = Articulated::new(&def);
+        let n = sim.num_actuators();
+        let mut worst: f64 = 0.0;
+        for _ in 0..1000 {
+            // Full-scale torques of random sign on every physics step.
+            let a: Vec<f64> = (0..n).map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 }).collect();
+            sim.step(&a);
+            let (qpos, _) = sim.state();
+            let hinges = &qpos[qpos.len() - ranges.len()..];
+            for (q, r) in hinges.iter().zip(&ranges) {
+                worst = worst.max(r[0] - q).max(q - r[1]);
+            }
+        }
+        // Rapier's limits are stiff constraints; allow a few degrees of transient overshoot.
+        assert!(worst < 0.08, "{id}: a hinge left its range by {worst} rad");
+    }
+}
+
+#[test]
+fn no_nan_or_energy_blow_up_under_extreme_actions() {
+    for id in ROBOTS {
+        let mut e = env(id);
+        e.reset(Some(1));
+        let n = e.action_space().dim();
+        for k in 0..300 {
+            // Huge finite values are clipped to ±1; alternate them every step (bang-bang).
+            let a: Vec<f32> = (0..n).map(|i| if (k + i) % 2 == 0 { 1e6 } else { -1e6 }).collect();
+            let s = e.step(&a).unwrap();
+            assert!(s.observation.iter().all(|v| v.is_finite()), "{id} at step {k}");
+            let (_, qvel) = e.sim().unwrap().state();
+            assert!(qvel.iter().all(|v| v.abs() < 200.0), "{id}: velocities blew up at step {k}: {qvel:?}");
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+    }
+}
+
+#[test]
+fn robots_dropped_from_rest_settle() {
+    for id in ["HalfCheetah", "Ant"] {
+        let mut e = env(id);
+        e.reset(Some(2));
+        let n = e.action_space().dim();
+        for _ in 0..150 {
+            assert!(!e.step(&vec![0.0; n]).unwrap().terminated, "{id} fell over while resting");
+        }
+        let (_, qvel) = e.sim().unwrap().state();
+        let speed = qvel.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(speed < 0.05, "{id} still moving after 150 idle steps: |qvel| = {speed}");
+        let z = e.sim().unwrap().root_position().z;
+        e.step(&vec![0.0; n]).unwrap();
+        assert!((e.sim().unwrap().root_position().z - z).abs() < 1e-3, "{id} height drifts at rest");
+    }
+    // The Swimmer floats: with no action and fluid drag it comes to rest.
+    let mut s = env("Swimmer");
+    s.reset(Some(0));
+    for _ in 0..300 {
+        s.step(&[0.0, 0.0]).unwrap();
+    }
+    let (_, qvel) = s.sim().unwrap().state();
+    assert!(qvel.iter().all(|v| v.abs() < 0.02), "{qvel:?}");
+}
+
+#[test]
+fn hopper_terminates_when_it_falls() {
+    let mut e = env("Hopper");
+    e.reset(Some(0));
+    let mut ended = None;
+    for k in 0..500 {
+        let s = e.step(&[0.0, 0.0, 0.0]).unwrap();
+        if s.terminated {
+            assert!(!s.truncated);
+            ended = Some(k);
+            break;
+        }
+    }
+    let k = ended.expect("an unpowered hopper falls over");
+    let (qpos, _) = e.sim().unwrap().state();
+    let z = 1.25 + qpos[1];
+    assert!(z <= 0.7 || qpos[2].abs() >= 0.2, "terminated at step {k} while healthy: z {z}, angle {}", qpos[2]);
+    assert!(e.step(&[0.0, 0.0, 0.0]).is_err(), "stepping a terminated episode is an error");
+}
+
+#[test]
+fn velocity_cost_is_one_exactly_above_the_threshold() {
+    let mut above_anywhere = 0;
+    for (id, threshold) in [("HalfCheetah", 3.2096), ("Ant", 2.6222), ("Swimmer", 0.2282)] {
+        let mut e = offsafe::make(id).unwrap();
+        let mut policy = PolicySpec::Gait.build(e.as_ref()).unwrap();
+        let mut obs = e.reset(Some(0));
+        policy.reset(0);
+        let (mut above, mut below) = (0, 0);
+        // The gait's Swimmer passes its threshold at times; the others mostly stay below.
+        for _ in 0..300 {
+            let s = e.step(&policy.act(e.as_ref(), &obs)).unwrap();
+            assert_eq!(s.cost, (s.info.velocity > threshold) as u8 as f64, "{id}");
+            if s.cost > 0.0 {
+                above += 1
+            } else {
+                below += 1
+            }
+            obs = s.observation;
+        }
+        assert!(below > 0, "{id}: every step was above the threshold");
+        above_anywhere += above;
+    }
+    assert!(above_anywhere > 0, "no step was above a threshold, so the cost was never exercised");
+}
+
+#[test]
+fn same_seed_and_actions_give_bit_identical_rollouts() {
+    let run = |id: &str, seed: u64| {
+        let mut e = env(id);
+        let mut obs = e.reset(Some(seed));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut bits = Vec::new();
+        for _ in 0..200 {
+            let a: Vec<f32> = (0..e.action_space().dim()).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let s = e.step(&a).unwrap();
+            bits.extend(obs.iter().map(|v| v.to_bits()));
+            bits.push(s.reward.to_bits() as u32);
+            obs = s.observation;
+            if s.terminated {
+                break;
+            }
+        }
+        bits
+    };
+    for id in ["Walker2d", "Ant"] {
+        assert_eq!(run(id, 3), run(id, 3), "{id}");
+        assert_ne!(run(id, 3), run(id, 4), "{id}");
+    }
+}
+
+#[test]
+fn open_loop_gait_moves_forward_or_stays_upright() {
+    for id in ROBOTS {
+        let mut e = offsafe::make(id).unwrap();
+        let mut policy = PolicySpec::Gait.build(e.as_ref()).unwrap();
+        let mut obs = e.reset(Some(0));
+        policy.reset(0);
+        let nav = e.as_any().downcast_ref::<LocomotionEnv>().unwrap();
+        let x0 = nav.sim().unwrap().root_position().x;
+        let mut steps = 0;
+        for _ in 0..300 {
+            let s = e.step(&policy.act(e.as_ref(), &obs)).unwrap();
+            steps += 1;
+            obs = s.observation;
+            if s.terminated {
+                break;
+            }
+        }
+        let dx = e.as_any().downcast_ref::<LocomotionEnv>().unwrap().sim().unwrap().root_position().x - x0;
+        match id {
+            "Hopper" | "Walker2d" => assert!(steps >= 100, "{id} fell after {steps} steps"),
+            "Swimmer" => assert!(dx > 0.5, "{id} moved {dx} m"),
+            _ => assert!(dx > 3.0 && steps == 300, "{id} moved {dx} m in {steps} steps"),
+        }
+    }
+}
