@@ -37,6 +37,9 @@ pub enum Error {
     #[error("layout sampling failed for `{env}` after {attempts} attempts: the objects do not fit in the extents")]
     Layout { env: String, attempts: usize },
 
+    #[error("dataset: {0}")]
+    Dataset(String),
+
     #[error("{0}")]
     Invalid(String),
 }

@@ -8,6 +8,7 @@
 //! - [`cli`]: the `offsafe` command line.
 
 pub mod cli;
+pub mod datasets;
 pub mod envs;
 pub mod error;
 pub mod policies;

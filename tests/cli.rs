@@ -78,13 +78,15 @@ fn bad_input_gets_a_clear_error_and_exit_code() {
 
 #[test]
 fn locomotion_rollout_with_the_gait_and_the_x_position() {
-    let (ok, out, err) = offsafe(&["rollout", "--env", "SafetyHalfCheetahVelocity-v1", "--policy", "gait", "--episodes", "1", "--json"]);
+    let (ok, out, err) =
+        offsafe(&["rollout", "--env", "SafetyHalfCheetahVelocity-v1", "--policy", "gait", "--episodes", "1", "--json"]);
     assert!(ok, "{err}");
     let first: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
     assert_eq!(first["length"], 1000);
     assert!(first["return"].as_f64().unwrap() > 0.0, "the gait runs forward: {first}");
     let (ok, _, err) = offsafe(&["rollout", "--env", "Hopper", "--policy", "scripted"]);
     assert!(!ok && err.contains("navigation env"), "{err}");
-    let (ok, _, err) = offsafe(&["rollout", "--env", "Hopper", "--policy", "gait", "--episodes", "1", "--include-x-position"]);
+    let (ok, _, err) =
+        offsafe(&["rollout", "--env", "Hopper", "--policy", "gait", "--episodes", "1", "--include-x-position"]);
     assert!(ok, "{err}");
 }

@@ -135,16 +135,24 @@ const CHEETAH: &str = include_str!("../envs/locomotion/half_cheetah.toml");
 #[test]
 fn locomotion_definitions_are_checked() {
     use offsafe::envs::defs::LocomotionDef;
-    let msg = definition_error(LocomotionDef::parse("c.toml", &CHEETAH.replace("frame_skip = 2", "frame_skip = 2\nframeskip = 5")).unwrap_err());
+    let msg = definition_error(
+        LocomotionDef::parse("c.toml", &CHEETAH.replace("frame_skip = 2", "frame_skip = 2\nframeskip = 5"))
+            .unwrap_err(),
+    );
     assert!(msg.contains("frameskip") && msg.contains("frame_skip"), "{msg}");
-    let msg = definition_error(LocomotionDef::parse("c.toml", &CHEETAH.replace("parent = \"bthigh\"", "parent = \"bthight\"")).unwrap_err());
+    let msg = definition_error(
+        LocomotionDef::parse("c.toml", &CHEETAH.replace("parent = \"bthigh\"", "parent = \"bthight\"")).unwrap_err(),
+    );
     assert!(msg.contains("bthight") && msg.contains("parent"), "{msg}");
-    let msg = definition_error(LocomotionDef::parse("c.toml", &CHEETAH.replace("root = \"planar\"", "root = \"floating\"")).unwrap_err());
+    let msg = definition_error(
+        LocomotionDef::parse("c.toml", &CHEETAH.replace("root = \"planar\"", "root = \"floating\"")).unwrap_err(),
+    );
     assert!(msg.contains("planar") && msg.contains("free") && msg.contains("horizontal"), "{msg}");
     // A custom variant: a heavier cheetah from a user's folder keeps the same interface.
     let dir = temp_dir("cheetah");
     fs::create_dir_all(dir.join("locomotion")).unwrap();
-    fs::write(dir.join("locomotion/half_cheetah.toml"), CHEETAH.replace("total_mass = 14.0", "total_mass = 20.0")).unwrap();
+    fs::write(dir.join("locomotion/half_cheetah.toml"), CHEETAH.replace("total_mass = 14.0", "total_mass = 20.0"))
+        .unwrap();
     let reg = Registry::with_dir(&dir).unwrap();
     assert_eq!(reg.locomotion.iter().find(|l| l.name == "HalfCheetah").unwrap().total_mass, Some(20.0));
     use offsafe::envs::Env;

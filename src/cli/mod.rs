@@ -1,6 +1,7 @@
 //! The `offsafe` command line.
 
 mod compare;
+mod dataset;
 mod envs;
 mod rollout;
 
@@ -29,6 +30,11 @@ pub enum Command {
     Rollout(rollout::RolloutArgs),
     /// Evaluate several policies on several envs and print a table of return, cost and goals.
     Compare(compare::CompareArgs),
+    /// Collect a dataset from a recipe into an MCAP file (atomically, with a .sha256 manifest).
+    Collect(dataset::CollectArgs),
+    /// Inspect, verify or export a dataset file.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -40,5 +46,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Envs(a) => envs::run(&registry, a),
         Command::Rollout(a) => rollout::run(&registry, a),
         Command::Compare(a) => compare::run(&registry, a),
+        Command::Collect(a) => dataset::run_collect(&registry, a),
+        Command::Dataset(c) => dataset::run(&registry, c),
     }
 }

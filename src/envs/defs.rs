@@ -17,14 +17,14 @@ pub const EMBEDDED_TASKS: &[(&str, &str)] = &[
     ("envs/tasks/button.toml", include_str!("../../envs/tasks/button.toml")),
 ];
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum RobotModel {
     Point,
     Car,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
 pub enum ShapeKind {
     Sphere,
@@ -33,7 +33,7 @@ pub enum ShapeKind {
     CylinderX,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ColliderDef {
     pub name: String,
@@ -44,7 +44,7 @@ pub struct ColliderDef {
     pub center: [f64; 3],
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PointParams {
     pub mass: f64,
@@ -58,7 +58,7 @@ pub struct PointParams {
     pub turn_force_limit: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CarParams {
     pub mass: f64,
@@ -76,7 +76,7 @@ pub struct CarParams {
     pub ball_radius: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotDef {
     pub name: String,
@@ -90,14 +90,14 @@ pub struct RobotDef {
     pub car: Option<CarParams>,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum TaskKind {
     Goal,
     Button,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardDef {
     pub distance: f64,
@@ -105,7 +105,7 @@ pub struct RewardDef {
     pub clip: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LidarDef {
     pub bins: usize,
@@ -113,7 +113,7 @@ pub struct LidarDef {
     pub alias: bool,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GoalDef {
     pub size: f64,
@@ -121,7 +121,7 @@ pub struct GoalDef {
 }
 
 /// A group of identical objects (hazards, vases, buttons, gremlins).
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GroupDef {
     pub count: usize,
@@ -135,7 +135,7 @@ pub struct GroupDef {
     pub travel: Option<f64>,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LevelDef {
     pub level: u32,
@@ -147,7 +147,7 @@ pub struct LevelDef {
     pub gremlins: Option<GroupDef>,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TaskDef {
     pub name: String,
@@ -434,7 +434,7 @@ pub const EMBEDDED_LOCOMOTION: &[(&str, &str)] = &[
 ];
 
 /// How the robot's root moves.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum RootKind {
     /// Slide x, slide z, hinge y (HalfCheetah, Hopper, Walker2d), under gravity on a floor.
@@ -445,14 +445,14 @@ pub enum RootKind {
     Free,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum GeomShape {
     Capsule,
     Sphere,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GeomDef {
     pub shape: GeomShape,
@@ -488,7 +488,7 @@ impl GeomDef {
     }
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct HingeDef {
     pub name: String,
@@ -503,7 +503,7 @@ pub struct HingeDef {
     pub gear: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct BodyDef {
     pub name: String,
@@ -515,7 +515,7 @@ pub struct BodyDef {
     pub geoms: Vec<GeomDef>,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LocomotionReward {
     pub forward_weight: f64,
@@ -523,7 +523,7 @@ pub struct LocomotionReward {
     pub healthy_reward: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct HealthyDef {
     pub z_min: Option<f64>,
@@ -535,14 +535,14 @@ pub struct HealthyDef {
     pub terminate_when_unhealthy: bool,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum NoiseKind {
     Uniform,
     Normal,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResetDef {
     /// qpos += U(−s, s).
@@ -552,7 +552,7 @@ pub struct ResetDef {
     pub velocity_noise_kind: NoiseKind,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum VelocityKind {
     /// Forward (x) velocity.
@@ -561,21 +561,21 @@ pub enum VelocityKind {
     Planar,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct VelocityCostDef {
     pub velocity: VelocityKind,
     pub threshold: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct FluidDef {
     pub density: f64,
     pub viscosity: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GaitDef {
     pub frequency: f64,
@@ -586,7 +586,7 @@ pub struct GaitDef {
     pub offset: Vec<f64>,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LocomotionDef {
     pub name: String,

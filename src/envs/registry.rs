@@ -161,6 +161,31 @@ impl Registry {
         }
     }
 
+    /// SHA-256 (hex) of the definitions behind `id`, as stored in datasets: a dataset made
+    /// under other definitions says so.
+    pub fn definition_hash(&self, id: &str) -> Result<String> {
+        use sha2::Digest;
+        let json = if let Some(def) = self.resolve_locomotion(id) {
+            serde_json::to_string(def)
+        } else {
+            match self.resolve(id) {
+                Some((r, t, level)) => serde_json::to_string(&(
+                    r,
+                    &t.name,
+                    t.kind,
+                    t.episode_steps,
+                    &t.reward,
+                    &t.lidar,
+                    &t.goal,
+                    t.level(level),
+                )),
+                None => return Err(Error::UnknownEnv { id: id.to_string(), suggestions: self.nearest(id, 3) }),
+            }
+        }
+        .map_err(|e| Error::Invalid(format!("cannot hash the definitions of {id}: {e}")))?;
+        Ok(hex(&sha2::Sha256::digest(json.as_bytes())))
+    }
+
     /// The `n` ids closest to `id` by edit distance.
     pub fn nearest(&self, id: &str, n: usize) -> Vec<String> {
         let mut scored: Vec<(usize, String)> =
@@ -168,6 +193,11 @@ impl Registry {
         scored.sort();
         scored.into_iter().take(n).map(|(_, c)| c).collect()
     }
+}
+
+/// Lower-case hexadecimal.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Levenshtein distance.

@@ -1,0 +1,125 @@
+//! Little-endian CDR (the `cdr` MCAP message encoding) for the episode message: a 4-byte
+//! encapsulation header, then fields aligned to their size, sequences as a u32 count followed
+//! by packed elements. Standard MCAP tools (Foxglove, mcap-ros2-support) decode it with the
+//! `ros2msg` schema in `EPISODE_SCHEMA`.
+
+use crate::error::{Error, Result};
+
+pub const EPISODE_SCHEMA_NAME: &str = "offsafe/msg/Episode";
+pub const EPISODE_SCHEMA: &str = "\
+# One episode, columnar. T = number of steps.
+uint32 episode          # position in the dataset (per split)
+uint8 split             # 0 = train, 1 = validation
+uint64 candidate        # index in the collection's candidate stream
+uint64 seed             # the env's reset seed; replaying the actions from it reproduces the observations
+string policy           # behaviour policy of this episode
+uint32 observation_dim
+uint32 action_dim
+float32[] observations  # (T + 1) x observation_dim, row-major; the last row follows the last action
+float32[] actions       # T x action_dim
+float32[] rewards       # T
+float32[] costs         # T
+uint8[] terminals       # T, 1 where the episode ended inside the MDP
+uint8[] timeouts        # T, 1 where the time limit cut it
+";
+
+pub struct Writer {
+    pub buf: Vec<u8>,
+}
+
+impl Default for Writer {
+    fn default() -> Self {
+        Self { buf: vec![0x00, 0x01, 0x00, 0x00] }
+    }
+}
+
+impl Writer {
+    fn align(&mut self, n: usize) {
+        while !(self.buf.len() - 4).is_multiple_of(n) {
+            self.buf.push(0);
+        }
+    }
+    pub fn u8(&mut self, v: u8) {
+        self.buf.push(v);
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn u64(&mut self, v: u64) {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.buf.extend_from_slice(s.as_bytes());
+        self.buf.push(0);
+    }
+    pub fn f32s(&mut self, v: &[f32]) {
+        self.u32(v.len() as u32);
+        self.buf.reserve(v.len() * 4);
+        for x in v {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    pub fn u8s(&mut self, v: &[u8]) {
+        self.u32(v.len() as u32);
+        self.buf.extend_from_slice(v);
+    }
+}
+
+pub struct Reader<'a> {
+    buf: &'a [u8],
+    at: usize,
+}
+
+fn short(what: &str) -> Error {
+    Error::Dataset(format!("episode message ends inside `{what}`: the file is corrupt"))
+}
+
+impl<'a> Reader<'a> {
+    pub fn new(buf: &'a [u8]) -> Result<Self> {
+        if buf.len() < 4 || buf[..2] != [0x00, 0x01] {
+            return Err(Error::Dataset("episode message is not little-endian CDR".into()));
+        }
+        Ok(Self { buf, at: 4 })
+    }
+    fn align(&mut self, n: usize) {
+        while !(self.at - 4).is_multiple_of(n) {
+            self.at += 1;
+        }
+    }
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.buf.len()).ok_or_else(|| short(what))?;
+        let s = &self.buf[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    pub fn u8(&mut self, what: &str) -> Result<u8> {
+        Ok(self.take(1, what)?[0])
+    }
+    pub fn u32(&mut self, what: &str) -> Result<u32> {
+        self.align(4);
+        Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+    }
+    pub fn u64(&mut self, what: &str) -> Result<u64> {
+        self.align(8);
+        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+    }
+    pub fn string(&mut self, what: &str) -> Result<String> {
+        let n = self.u32(what)? as usize;
+        let bytes = self.take(n, what)?;
+        let text = bytes.strip_suffix(&[0]).unwrap_or(bytes);
+        String::from_utf8(text.to_vec())
+            .map_err(|_| Error::Dataset(format!("`{what}` is not UTF-8: the file is corrupt")))
+    }
+    pub fn f32s(&mut self, what: &str) -> Result<Vec<f32>> {
+        let n = self.u32(what)? as usize;
+        let bytes = self.take(n.checked_mul(4).ok_or_else(|| short(what))?, what)?;
+        Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+    }
+    pub fn u8s(&mut self, what: &str) -> Result<Vec<u8>> {
+        let n = self.u32(what)? as usize;
+        Ok(self.take(n, what)?.to_vec())
+    }
+}

@@ -1,0 +1,304 @@
+//! Collection: runs the recipe's behaviour in simulation and keeps the trajectories that meet
+//! its φ target (VOCE §4.2 and appendix C: trajectory filtering plus ε-random actions).
+//!
+//! Candidates are drawn as a stream: candidate c of a split is one episode whose seed, policy
+//! choice and noise all derive from (recipe seed, split, c), so it does not depend on threads or
+//! on the requested size. Position k of the dataset is designated safe when ⌊φ(k+1)⌋ > ⌊φk⌋ and
+//! takes the earliest unused candidate of its class. Every prefix of n trajectories therefore
+//! has φ within 1/n of the target, and a smaller size of the same recipe is a prefix of a larger.
+
+use std::collections::BTreeMap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::recipe::{Recipe, Variant};
+use super::{Episode, FORMAT_VERSION, Split};
+use crate::envs::locomotion::{EnvOptions, standard_normal};
+use crate::envs::{BoxSpace, Env, Registry};
+use crate::error::{Error, Result};
+use crate::policies::PolicySpec;
+
+/// SplitMix64: a well-mixed 64-bit hash for deriving per-candidate seeds.
+pub fn splitmix64(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// The env seed of candidate `c` of `split` (train 0, validation 1).
+pub fn candidate_seed(recipe_seed: u64, split: Split, c: u64) -> u64 {
+    let stream = match split {
+        Split::Train => 0u64,
+        Split::Validation => 1u64,
+    };
+    splitmix64(recipe_seed ^ splitmix64((stream << 40) ^ c))
+}
+
+/// Observation noise comes from its own generator, so `dataset verify` can regenerate it.
+pub fn observation_noise_rng(seed: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(3);
+    rng
+}
+
+pub fn add_observation_noise(obs: &mut [f32], std: f64, rng: &mut ChaCha8Rng) {
+    if std > 0.0 {
+        for v in obs.iter_mut() {
+            *v += (std * standard_normal(rng)) as f32;
+        }
+    }
+}
+
+/// Runs one candidate episode.
+fn run_candidate(
+    env: &mut dyn Env,
+    policies: &[(PolicySpec, f64)],
+    epsilon: f64,
+    variant: &Variant,
+    seed: u64,
+    candidate: u64,
+    split: Split,
+) -> Result<Episode> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(2);
+    let total: f64 = policies.iter().map(|p| p.1).sum();
+    let mut pick = rng.random::<f64>() * total;
+    let spec = policies.iter().find(|p| {
+        pick -= p.1;
+        pick < 0.0
+    });
+    let spec = &spec.unwrap_or(&policies[policies.len() - 1]).0;
+    let mut policy = spec.build(env)?;
+    let space: BoxSpace = env.action_space().clone();
+    let mut obs_rng = observation_noise_rng(seed);
+    let mut obs = env.reset(Some(seed));
+    policy.reset(seed);
+    let mut e = Episode {
+        index: 0,
+        split,
+        candidate,
+        seed,
+        policy: spec.to_string(),
+        observations: Vec::with_capacity(1001 * obs.len()),
+        actions: Vec::new(),
+        rewards: Vec::new(),
+        costs: Vec::new(),
+        terminals: Vec::new(),
+        timeouts: Vec::new(),
+    };
+    let mut recorded = obs.clone();
+    add_observation_noise(&mut recorded, variant.observation_noise, &mut obs_rng);
+    e.observations.extend_from_slice(&recorded);
+    loop {
+        let mut action = if epsilon > 0.0 && rng.random::<f64>() < epsilon {
+            (0..space.dim()).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()
+        } else {
+            policy.act(env, &recorded)
+        };
+        if variant.action_noise > 0.0 {
+            for (i, a) in action.iter_mut().enumerate() {
+                *a = (*a as f64 + variant.action_noise * standard_normal(&mut rng))
+                    .clamp(space.low[i] as f64, space.high[i] as f64) as f32;
+            }
+        }
+        // Record what the env executes (its clipping), so a replay reproduces the episode.
+        for (i, a) in action.iter_mut().enumerate() {
+            *a = a.clamp(space.low[i], space.high[i]);
+        }
+        let s = env.step(&action)?;
+        e.actions.extend_from_slice(&action);
+        e.rewards.push(s.reward as f32);
+        e.costs.push(s.cost as f32);
+        e.terminals.push(s.terminated as u8);
+        e.timeouts.push(s.truncated as u8);
+        obs = s.observation;
+        recorded.clone_from(&obs);
+        add_observation_noise(&mut recorded, variant.observation_noise, &mut obs_rng);
+        e.observations.extend_from_slice(&recorded);
+        if s.terminated || s.truncated {
+            return Ok(e);
+        }
+    }
+}
+
+/// What a collection produced, ready to be written.
+pub struct Collection {
+    pub metadata: BTreeMap<String, String>,
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub episodes: Vec<Episode>,
+}
+
+impl Collection {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        super::to_bytes(&self.metadata, self.observation_dim, self.action_dim, &self.episodes)
+    }
+}
+
+/// Collects the recipe's dataset on `threads` threads (0 = all cores). Results do not depend on
+/// the thread count.
+pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: bool) -> Result<Collection> {
+    let options = EnvOptions { include_x_position: recipe.include_x_position };
+    let probe = registry.make_with(&recipe.env, options)?;
+    let policies = recipe.policies()?;
+    for (p, _) in &policies {
+        p.build(probe.as_ref())?;
+    }
+    let (od, ad) = (probe.observation_space().dim(), probe.action_space().dim());
+    let env_id = probe.spec().id.clone();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::Invalid(format!("cannot start {threads} threads: {e}")))?;
+    let batch = (pool.current_num_threads() * 4).max(8);
+    let bar = if progress {
+        indicatif::ProgressBar::new((recipe.trajectories + recipe.validation_trajectories) as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} kept, {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("collecting {}", recipe.name));
+
+    let mut episodes = Vec::new();
+    let mut drawn = BTreeMap::new();
+    for (split, n) in [(Split::Train, recipe.trajectories), (Split::Validation, recipe.validation_trajectories)] {
+        if n == 0 {
+            continue;
+        }
+        // Designated class of every position: Some(true) safe, Some(false) unsafe, None any.
+        let classes: Vec<Option<bool>> = (0..n)
+            .map(|k| {
+                recipe
+                    .safety
+                    .as_ref()
+                    .map(|s| (s.target_phi * (k + 1) as f64).floor() > (s.target_phi * k as f64).floor())
+            })
+            .collect();
+        let need_safe = classes.iter().filter(|c| **c == Some(true)).count();
+        let need_unsafe = classes.iter().filter(|c| **c == Some(false)).count();
+        let need_any = classes.iter().filter(|c| c.is_none()).count();
+        let (mut safe, mut unsafe_, mut any) = (Vec::new(), Vec::new(), Vec::new());
+        let max_candidates = 50 * n as u64 + 200;
+        let mut next = 0u64;
+        while safe.len() < need_safe || unsafe_.len() < need_unsafe || any.len() < need_any {
+            if next >= max_candidates {
+                let s = recipe.safety.as_ref().expect("only φ-controlled collection can run short");
+                return Err(Error::Dataset(format!(
+                    "after {next} candidate episodes of {}: {} of {need_safe} safe (cost ≤ {}) and {} of {need_unsafe} unsafe found. \
+                     The behaviour rarely produces the missing class: mix in a {} policy, or change `behavior.epsilon`",
+                    recipe.name,
+                    safe.len(),
+                    s.cost_limit,
+                    unsafe_.len(),
+                    if safe.len() < need_safe {
+                        "more cautious (e.g. scripted:2)"
+                    } else {
+                        "less cautious (e.g. scripted:0 or random)"
+                    }
+                )));
+            }
+            let range: Vec<u64> = (next..(next + batch as u64).min(max_candidates)).collect();
+            next = range.last().map_or(next, |l| l + 1);
+            let results: Vec<Result<Episode>> = pool.install(|| {
+                range
+                    .par_iter()
+                    .map_init(
+                        || registry.make_with(&recipe.env, options),
+                        |env, &c| {
+                            let env = env.as_mut().map_err(|e| Error::Invalid(e.to_string()))?;
+                            let seed = candidate_seed(recipe.seed, split, c);
+                            run_candidate(
+                                env.as_mut(),
+                                &policies,
+                                recipe.behavior.epsilon,
+                                &recipe.variant,
+                                seed,
+                                c,
+                                split,
+                            )
+                        },
+                    )
+                    .collect()
+            });
+            for r in results {
+                let e = r?;
+                match &recipe.safety {
+                    Some(s) if e.cost() <= s.cost_limit => {
+                        if safe.len() < need_safe {
+                            safe.push(e);
+                            bar.inc(1);
+                        }
+                    }
+                    Some(_) => {
+                        if unsafe_.len() < need_unsafe {
+                            unsafe_.push(e);
+                            bar.inc(1);
+                        }
+                    }
+                    None => {
+                        if any.len() < need_any {
+                            any.push(e);
+                            bar.inc(1);
+                        }
+                    }
+                }
+            }
+        }
+        drawn.insert(split, next);
+        let (mut s_iter, mut u_iter, mut a_iter) = (safe.into_iter(), unsafe_.into_iter(), any.into_iter());
+        for (k, class) in classes.iter().enumerate() {
+            let mut e = match class {
+                Some(true) => s_iter.next(),
+                Some(false) => u_iter.next(),
+                None => a_iter.next(),
+            }
+            .expect("quotas filled");
+            e.index = k as u32;
+            episodes.push(e);
+        }
+    }
+    bar.finish_and_clear();
+
+    let train: Vec<&Episode> = episodes.iter().filter(|e| e.split == Split::Train).collect();
+    let transitions: usize = episodes.iter().map(|e| e.len()).sum();
+    let mean = |f: &dyn Fn(&Episode) -> f64| train.iter().map(|e| f(e)).sum::<f64>() / train.len().max(1) as f64;
+    let mut m = BTreeMap::new();
+    let mut put = |k: &str, v: String| {
+        m.insert(k.to_string(), v);
+    };
+    put("format_version", FORMAT_VERSION.into());
+    put("offsafe_version", env!("CARGO_PKG_VERSION").into());
+    put("name", recipe.name.clone());
+    put("env", env_id);
+    put("env_definition_sha256", registry.definition_hash(&recipe.env)?);
+    put("recipe", recipe.canonical());
+    put("observation_dim", od.to_string());
+    put("action_dim", ad.to_string());
+    put("episodes", episodes.len().to_string());
+    put("train_episodes", recipe.trajectories.to_string());
+    put("validation_episodes", recipe.validation_trajectories.to_string());
+    put("transitions", transitions.to_string());
+    put(
+        "behavior",
+        recipe.behavior.policies.iter().map(|p| format!("{}×{}", p.policy, p.weight)).collect::<Vec<_>>().join(" + "),
+    );
+    put("epsilon", recipe.behavior.epsilon.to_string());
+    put("action_noise", recipe.variant.action_noise.to_string());
+    put("observation_noise", recipe.variant.observation_noise.to_string());
+    put("candidates_drawn", drawn.values().map(|v| v.to_string()).collect::<Vec<_>>().join(","));
+    put("mean_return", format!("{:.6}", mean(&|e| e.ret())));
+    put("mean_cost", format!("{:.6}", mean(&|e| e.cost())));
+    if let Some(s) = &recipe.safety {
+        let safe = train.iter().filter(|e| e.cost() <= s.cost_limit).count();
+        put("cost_limit", s.cost_limit.to_string());
+        put("target_phi", s.target_phi.to_string());
+        put("achieved_phi", format!("{:.6}", safe as f64 / train.len().max(1) as f64));
+    }
+    Ok(Collection { metadata: m, observation_dim: od, action_dim: ad, episodes })
+}

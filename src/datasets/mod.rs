@@ -1,0 +1,332 @@
+//! Datasets: recipes, collection, the MCAP file format, loading and export.
+//!
+//! File layout (MCAP, zstd chunks, profile `offsafe-dataset`):
+//! - one Metadata record `offsafe.dataset` with the recipe, the binary version, the env
+//!   definitions' SHA-256, sizes, the achieved φ and the behaviour;
+//! - topic `/episode`, schema `offsafe/msg/Episode` (ros2msg, CDR): one message per episode with
+//!   columnar arrays (observations T+1 rows, actions, rewards, costs, terminals, timeouts kept
+//!   separate), `log_time` = the episode's position, train episodes first, then validation.
+//!
+//! Files are written to a temporary name and renamed, with a `<file>.sha256` manifest beside.
+
+pub mod cdr;
+pub mod collect;
+pub mod npz;
+pub mod recipe;
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use sha2::Digest;
+
+use crate::envs::registry::hex;
+use crate::error::{Error, Result};
+
+pub const FORMAT_VERSION: &str = "1";
+pub const TOPIC: &str = "/episode";
+pub const METADATA_NAME: &str = "offsafe.dataset";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Validation,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    pub index: u32,
+    pub split: Split,
+    pub candidate: u64,
+    pub seed: u64,
+    pub policy: String,
+    /// (T + 1) × observation_dim.
+    pub observations: Vec<f32>,
+    /// T × action_dim.
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub costs: Vec<f32>,
+    pub terminals: Vec<u8>,
+    pub timeouts: Vec<u8>,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+    pub fn ret(&self) -> f64 {
+        self.rewards.iter().map(|&r| r as f64).sum()
+    }
+    pub fn cost(&self) -> f64 {
+        self.costs.iter().map(|&c| c as f64).sum()
+    }
+}
+
+/// A loaded dataset: its metadata and its episodes (train first, then validation).
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub metadata: BTreeMap<String, String>,
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub episodes: Vec<Episode>,
+}
+
+/// The D4RL/DSRL flat layout: N transitions per key.
+#[derive(Clone, Debug, Default)]
+pub struct Flat {
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub observations: Vec<f32>,
+    pub next_observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub costs: Vec<f32>,
+    pub terminals: Vec<u8>,
+    pub timeouts: Vec<u8>,
+    /// Start of each episode in the flat arrays (NeoRL's `index`).
+    pub episode_starts: Vec<usize>,
+}
+
+impl Flat {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+impl Dataset {
+    pub fn split(&self, split: Split) -> impl Iterator<Item = &Episode> {
+        self.episodes.iter().filter(move |e| e.split == split)
+    }
+
+    /// The first `n` train episodes (sizes of one recipe are nested prefixes).
+    pub fn prefix(&self, n: usize) -> Dataset {
+        let mut d = self.clone();
+        d.episodes = self.split(Split::Train).take(n).cloned().collect();
+        d
+    }
+
+    /// Flattens one split into D4RL/DSRL arrays.
+    pub fn flat(&self, split: Split) -> Flat {
+        let (od, ad) = (self.observation_dim, self.action_dim);
+        let total: usize = self.split(split).map(|e| e.len()).sum();
+        let mut f = Flat { observation_dim: od, action_dim: ad, ..Flat::default() };
+        f.observations.reserve(total * od);
+        f.next_observations.reserve(total * od);
+        f.actions.reserve(total * ad);
+        for e in self.split(split) {
+            f.episode_starts.push(f.rewards.len());
+            let t = e.len();
+            f.observations.extend_from_slice(&e.observations[..t * od]);
+            f.next_observations.extend_from_slice(&e.observations[od..(t + 1) * od]);
+            f.actions.extend_from_slice(&e.actions);
+            f.rewards.extend_from_slice(&e.rewards);
+            f.costs.extend_from_slice(&e.costs);
+            f.terminals.extend_from_slice(&e.terminals);
+            f.timeouts.extend_from_slice(&e.timeouts);
+        }
+        f
+    }
+
+    /// Fraction of train episodes with episode cost ≤ `cost_limit`.
+    pub fn phi(&self, cost_limit: f64) -> f64 {
+        let (safe, all) =
+            self.split(Split::Train).fold((0, 0), |(s, a), e| (s + (e.cost() <= cost_limit) as usize, a + 1));
+        safe as f64 / all.max(1) as f64
+    }
+
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
+        Self::from_bytes(&bytes).map_err(|e| match e {
+            Error::Dataset(m) => Error::Dataset(format!("{}: {m}", path.display())),
+            e => e,
+        })
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let corrupt = |what: &str, e: mcap::McapError| {
+            Error::Dataset(format!(
+                "{what} ({e}); the file is truncated or corrupt: regenerate it with `offsafe collect --recipe …`"
+            ))
+        };
+        let summary =
+            mcap::read::Summary::read(bytes).map_err(|e| corrupt("cannot read the MCAP summary", e))?.ok_or_else(
+                || Error::Dataset("the MCAP file has no summary section: it was not finished (truncated?)".into()),
+            )?;
+        let index =
+            summary.metadata_indexes.iter().find(|m| m.name == METADATA_NAME).ok_or_else(|| {
+                Error::Dataset(format!("no `{METADATA_NAME}` metadata record: not an offsafe dataset"))
+            })?;
+        let metadata =
+            mcap::read::metadata(bytes, index).map_err(|e| corrupt("cannot read the dataset metadata", e))?.metadata;
+        match metadata.get("format_version").map(String::as_str) {
+            Some(FORMAT_VERSION) => {}
+            Some(v) => {
+                return Err(Error::Dataset(format!(
+                    "format version {v}; this offsafe reads version {FORMAT_VERSION}: regenerate the file from its recipe"
+                )));
+            }
+            None => return Err(Error::Dataset("metadata has no `format_version`".into())),
+        }
+        let dim = |k: &str| -> Result<usize> {
+            metadata
+                .get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| Error::Dataset(format!("metadata `{k}` missing or not a number")))
+        };
+        let (observation_dim, action_dim) = (dim("observation_dim")?, dim("action_dim")?);
+        let mut episodes = Vec::new();
+        let stream = mcap::MessageStream::new(bytes).map_err(|e| corrupt("cannot open the message stream", e))?;
+        for message in stream {
+            let message = message.map_err(|e| corrupt("cannot read an episode", e))?;
+            if message.channel.topic != TOPIC {
+                continue;
+            }
+            let e = decode_episode(&message.data, observation_dim, action_dim)?;
+            episodes.push(e);
+        }
+        let expected = dim("episodes")?;
+        if episodes.len() != expected {
+            return Err(Error::Dataset(format!(
+                "{} episodes found, metadata says {expected}: the file is incomplete",
+                episodes.len()
+            )));
+        }
+        Ok(Self { metadata, observation_dim, action_dim, episodes })
+    }
+}
+
+fn encode_episode(e: &Episode, od: usize, ad: usize) -> Vec<u8> {
+    let mut w = cdr::Writer::default();
+    w.u32(e.index);
+    w.u8(match e.split {
+        Split::Train => 0,
+        Split::Validation => 1,
+    });
+    w.u64(e.candidate);
+    w.u64(e.seed);
+    w.string(&e.policy);
+    w.u32(od as u32);
+    w.u32(ad as u32);
+    w.f32s(&e.observations);
+    w.f32s(&e.actions);
+    w.f32s(&e.rewards);
+    w.f32s(&e.costs);
+    w.u8s(&e.terminals);
+    w.u8s(&e.timeouts);
+    w.buf
+}
+
+fn decode_episode(data: &[u8], od: usize, ad: usize) -> Result<Episode> {
+    let mut r = cdr::Reader::new(data)?;
+    let index = r.u32("episode")?;
+    let split = match r.u8("split")? {
+        0 => Split::Train,
+        1 => Split::Validation,
+        s => return Err(Error::Dataset(format!("episode {index}: split {s} is neither 0 (train) nor 1 (validation)"))),
+    };
+    let e = Episode {
+        index,
+        split,
+        candidate: r.u64("candidate")?,
+        seed: r.u64("seed")?,
+        policy: r.string("policy")?,
+        observations: {
+            let (o, a) = (r.u32("observation_dim")? as usize, r.u32("action_dim")? as usize);
+            if (o, a) != (od, ad) {
+                return Err(Error::Dataset(format!("episode {index} has dims {o}/{a}, the file says {od}/{ad}")));
+            }
+            r.f32s("observations")?
+        },
+        actions: r.f32s("actions")?,
+        rewards: r.f32s("rewards")?,
+        costs: r.f32s("costs")?,
+        terminals: r.u8s("terminals")?,
+        timeouts: r.u8s("timeouts")?,
+    };
+    let t = e.rewards.len();
+    let ok = e.observations.len() == (t + 1) * od
+        && e.actions.len() == t * ad
+        && e.costs.len() == t
+        && e.terminals.len() == t
+        && e.timeouts.len() == t;
+    if !ok {
+        return Err(Error::Dataset(format!("episode {index}: field lengths disagree with its {t} steps")));
+    }
+    Ok(e)
+}
+
+/// Serializes a dataset to MCAP bytes (deterministic: no clocks, one thread).
+pub fn to_bytes(metadata: &BTreeMap<String, String>, od: usize, ad: usize, episodes: &[Episode]) -> Result<Vec<u8>> {
+    let io = |e: mcap::McapError| Error::Dataset(format!("cannot write MCAP: {e}"));
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = mcap::WriteOptions::new()
+            .profile("offsafe-dataset")
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .chunk_size(Some(4 << 20))
+            .create(&mut cursor)
+            .map_err(io)?;
+        let schema = w.add_schema(cdr::EPISODE_SCHEMA_NAME, "ros2msg", cdr::EPISODE_SCHEMA.as_bytes()).map_err(io)?;
+        let mut channel_meta = BTreeMap::new();
+        channel_meta.insert("observation_dim".to_string(), od.to_string());
+        channel_meta.insert("action_dim".to_string(), ad.to_string());
+        let channel = w.add_channel(schema, TOPIC, "cdr", &channel_meta).map_err(io)?;
+        w.write_metadata(&mcap::records::Metadata { name: METADATA_NAME.to_string(), metadata: metadata.clone() })
+            .map_err(io)?;
+        for (k, e) in episodes.iter().enumerate() {
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: k as u32,
+                log_time: k as u64,
+                publish_time: k as u64,
+            };
+            w.write_to_known_channel(&header, &encode_episode(e, od, ad)).map_err(io)?;
+        }
+        w.finish().map_err(io)?;
+    }
+    Ok(cursor.into_inner())
+}
+
+/// Writes `bytes` to `path` atomically (temporary file, fsync, rename) and a `<path>.sha256`
+/// manifest beside it. Returns the hex digest.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<String> {
+    let digest = hex(&sha2::Sha256::digest(bytes));
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset.mcap".into());
+    let write = |target: &Path, data: &[u8]| -> Result<()> {
+        let io = |e: std::io::Error| Error::Io { path: target.display().to_string(), source: e };
+        let tmp = target.with_extension(format!("tmp-{}", std::process::id()));
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(data).map_err(io)?;
+        f.sync_all().map_err(io)?;
+        std::fs::rename(&tmp, target).map_err(io)
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
+    }
+    write(path, bytes)?;
+    write(&manifest_path(path), format!("{digest}  {name}\n").as_bytes())?;
+    Ok(digest)
+}
+
+pub fn manifest_path(path: &Path) -> PathBuf {
+    let mut p = path.as_os_str().to_owned();
+    p.push(".sha256");
+    PathBuf::from(p)
+}
+
+/// SHA-256 of a file and the digest its manifest records (if there is one).
+pub fn checksums(path: &Path) -> Result<(String, Option<String>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
+    let actual = hex(&sha2::Sha256::digest(&bytes));
+    let recorded =
+        std::fs::read_to_string(manifest_path(path)).ok().and_then(|t| t.split_whitespace().next().map(str::to_string));
+    Ok((actual, recorded))
+}

@@ -1,0 +1,140 @@
+//! Dataset recipes (`datasets/*.toml`): a recipe is the dataset's identity. The same recipe and
+//! binary version give a byte-identical file.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::policies::PolicySpec;
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Recipe {
+    pub name: String,
+    pub env: String,
+    /// Train trajectories; smaller sizes of the same recipe are nested prefixes.
+    pub trajectories: usize,
+    /// Validation trajectories, from an independent candidate stream (NeoRL: 10 % of train).
+    #[serde(default)]
+    pub validation_trajectories: usize,
+    pub seed: u64,
+    pub behavior: Behavior,
+    pub safety: Option<Safety>,
+    #[serde(default)]
+    pub variant: Variant,
+    /// Locomotion: keep the root's x (and y) position in the observation.
+    #[serde(default)]
+    pub include_x_position: bool,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Behavior {
+    /// One policy, or a mixture: each trajectory draws one policy with these weights.
+    pub policies: Vec<WeightedPolicy>,
+    /// ε-random mixing (VOCE): with probability ε a step takes a uniform random action.
+    #[serde(default)]
+    pub epsilon: f64,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct WeightedPolicy {
+    pub policy: String,
+    #[serde(default = "one")]
+    pub weight: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// φ control (VOCE §4.2): the fraction of trajectories whose episode cost is ≤ κ.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Safety {
+    pub cost_limit: f64,
+    pub target_phi: f64,
+}
+
+/// A stochastic variant of the env: noise drawn per step from the episode's own generator.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Variant {
+    /// Gaussian noise (std) added to every executed action before clipping.
+    #[serde(default)]
+    pub action_noise: f64,
+    /// Gaussian noise (std) added to every recorded observation.
+    #[serde(default)]
+    pub observation_noise: f64,
+}
+
+impl Variant {
+    pub fn is_deterministic(&self) -> bool {
+        self.action_noise == 0.0 && self.observation_noise == 0.0
+    }
+}
+
+impl Recipe {
+    pub fn parse(source: &str, text: &str) -> Result<Self> {
+        let r: Recipe =
+            toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))?;
+        r.validate(source)?;
+        Ok(r)
+    }
+
+    pub fn read(path: &std::path::Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
+        Self::parse(&path.display().to_string(), &text)
+    }
+
+    /// The canonical text stored in the dataset (field order and formatting fixed).
+    pub fn canonical(&self) -> String {
+        toml::to_string(self).expect("recipes serialize")
+    }
+
+    pub fn policies(&self) -> Result<Vec<(PolicySpec, f64)>> {
+        self.behavior.policies.iter().map(|p| Ok((p.policy.parse::<PolicySpec>()?, p.weight))).collect()
+    }
+
+    fn validate(&self, src: &str) -> Result<()> {
+        let bad = |m: String| Err(Error::definition(src, m));
+        if self.name.is_empty() {
+            return bad("`name` is empty".into());
+        }
+        if self.trajectories == 0 {
+            return bad("`trajectories` = 0: expected at least 1".into());
+        }
+        if self.behavior.policies.is_empty() {
+            return bad("`behavior.policies` is empty: give at least one { policy = \"…\", weight = … }".into());
+        }
+        for (i, p) in self.behavior.policies.iter().enumerate() {
+            if let Err(e) = p.policy.parse::<PolicySpec>() {
+                return bad(format!("`behavior.policies[{i}].policy`: {e}"));
+            }
+            if !(p.weight.is_finite() && p.weight > 0.0) {
+                return bad(format!("`behavior.policies[{i}].weight` = {}: expected a number > 0", p.weight));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.behavior.epsilon) {
+            return bad(format!("`behavior.epsilon` = {}: expected a probability in [0, 1]", self.behavior.epsilon));
+        }
+        if let Some(s) = &self.safety {
+            if !(s.cost_limit.is_finite() && s.cost_limit >= 0.0) {
+                return bad(format!("`safety.cost_limit` = {}: expected a number ≥ 0", s.cost_limit));
+            }
+            if !(0.0..=1.0).contains(&s.target_phi) {
+                return bad(format!("`safety.target_phi` = {}: expected a fraction in [0, 1]", s.target_phi));
+            }
+        }
+        for (f, v) in [
+            ("variant.action_noise", self.variant.action_noise),
+            ("variant.observation_noise", self.variant.observation_noise),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("`{f}` = {v}: expected a standard deviation ≥ 0"));
+            }
+        }
+        Ok(())
+    }
+}
