@@ -21,6 +21,7 @@ float32[] rewards       # T
 float32[] costs         # T
 uint8[] terminals       # T, 1 where the episode ended inside the MDP
 uint8[] timeouts        # T, 1 where the time limit cut it
+uint32 crc32            # CRC-32 of every byte of the message before this field
 ";
 
 pub struct Writer {
@@ -65,6 +66,13 @@ impl Writer {
     pub fn u8s(&mut self, v: &[u8]) {
         self.u32(v.len() as u32);
         self.buf.extend_from_slice(v);
+    }
+    /// Appends the CRC-32 of everything written so far (aligned like any u32).
+    pub fn finish_with_crc(mut self) -> Vec<u8> {
+        self.align(4);
+        let crc = crc32fast::hash(&self.buf);
+        self.buf.extend_from_slice(&crc.to_le_bytes());
+        self.buf
     }
 }
 
@@ -121,5 +129,15 @@ impl<'a> Reader<'a> {
     pub fn u8s(&mut self, what: &str) -> Result<Vec<u8>> {
         let n = self.u32(what)? as usize;
         Ok(self.take(n, what)?.to_vec())
+    }
+    /// Reads the trailing CRC-32 and checks it against the bytes before it.
+    pub fn check_crc(&mut self, what: &str) -> Result<()> {
+        self.align(4);
+        let covered = self.at;
+        let stored = u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes"));
+        if crc32fast::hash(&self.buf[..covered]) != stored {
+            return Err(Error::Dataset(format!("{what} fails its CRC-32 check: the file is corrupt")));
+        }
+        Ok(())
     }
 }

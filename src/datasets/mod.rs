@@ -13,6 +13,7 @@ pub mod cdr;
 pub mod collect;
 pub mod npz;
 pub mod recipe;
+pub mod sampler;
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -220,7 +221,7 @@ fn encode_episode(e: &Episode, od: usize, ad: usize) -> Vec<u8> {
     w.f32s(&e.costs);
     w.u8s(&e.terminals);
     w.u8s(&e.timeouts);
-    w.buf
+    w.finish_with_crc()
 }
 
 fn decode_episode(data: &[u8], od: usize, ad: usize) -> Result<Episode> {
@@ -250,6 +251,7 @@ fn decode_episode(data: &[u8], od: usize, ad: usize) -> Result<Episode> {
         terminals: r.u8s("terminals")?,
         timeouts: r.u8s("timeouts")?,
     };
+    r.check_crc(&format!("episode {index}"))?;
     let t = e.rewards.len();
     let ok = e.observations.len() == (t + 1) * od
         && e.actions.len() == t * ad

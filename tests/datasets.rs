@@ -1,0 +1,202 @@
+//! Datasets: recipes, reproducibility, φ control, nested sizes, terminals vs timeouts, damaged
+//! files, replay verification, interoperability with Python readers.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use offsafe::datasets::collect::collect;
+use offsafe::datasets::recipe::Recipe;
+use offsafe::datasets::sampler::SegmentSampler;
+use offsafe::datasets::{self, Dataset, Split};
+use offsafe::error::Error;
+use offsafe::registry;
+
+fn recipe(env: &str, n: usize, phi: Option<f64>) -> Recipe {
+    let safety = phi.map(|p| format!("[safety]\ncost_limit = 20.0\ntarget_phi = {p}\n")).unwrap_or_default();
+    let policies = if env.contains("Goal") || env.contains("Button") {
+        r#"[{ policy = "scripted:0", weight = 0.5 }, { policy = "scripted:2", weight = 0.5 }]"#
+    } else {
+        r#"[{ policy = "random" }]"#
+    };
+    let text = format!(
+        "name = \"test-{env}\"\nenv = \"{env}\"\ntrajectories = {n}\nvalidation_trajectories = 2\nseed = 3\n\n[behavior]\npolicies = {policies}\nepsilon = 0.1\n\n{safety}"
+    );
+    Recipe::parse("test recipe", &text).unwrap()
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("offsafe-datasets-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn recipe_round_trips_and_rejects_unknown_fields() {
+    let r = recipe("PointGoal1", 10, Some(0.4));
+    assert_eq!(Recipe::parse("again", &r.canonical()).unwrap(), r);
+    let shipped = std::fs::read_to_string("datasets/pointgoal1-phi0.6.toml").unwrap();
+    let bad = shipped.replace("seed = 0", "seed = 0\nsed = 1");
+    let msg = Recipe::parse("bad.toml", &bad).unwrap_err().to_string();
+    assert!(msg.contains("bad.toml") && msg.contains("sed") && msg.contains("seed"), "{msg}");
+    let bad = shipped.replace("target_phi = 0.6", "target_phi = 1.6");
+    assert!(Recipe::parse("bad.toml", &bad).unwrap_err().to_string().contains("target_phi"));
+    let bad = shipped.replace("scripted:2", "scripted:careful");
+    assert!(Recipe::parse("bad.toml", &bad).unwrap_err().to_string().contains("policies[1].policy"));
+}
+
+#[test]
+fn same_recipe_gives_identical_bytes_whatever_the_threads() {
+    let r = recipe("CarGoal1", 6, Some(0.5));
+    let a = collect(registry(), &r, 1, false).unwrap().to_bytes().unwrap();
+    let b = collect(registry(), &r, 2, false).unwrap().to_bytes().unwrap();
+    assert_eq!(a, b);
+    let mut other = r.clone();
+    other.seed = 4;
+    assert_ne!(a, collect(registry(), &other, 2, false).unwrap().to_bytes().unwrap());
+}
+
+#[test]
+fn achieved_phi_matches_the_target() {
+    for (env, phi) in [("PointGoal1", 0.2), ("PointGoal1", 0.6), ("PointGoal1", 1.0), ("CarGoal1", 0.4)] {
+        let c = collect(registry(), &recipe(env, 20, Some(phi)), 0, false).unwrap();
+        let d = Dataset::from_bytes(&c.to_bytes().unwrap()).unwrap();
+        let achieved = d.phi(20.0);
+        assert!((achieved - phi).abs() <= 0.05, "{env} φ {phi}: achieved {achieved}");
+        assert_eq!(d.metadata["achieved_phi"].parse::<f64>().unwrap(), achieved);
+    }
+}
+
+#[test]
+fn smaller_sizes_are_nested_prefixes() {
+    let small = collect(registry(), &recipe("PointGoal1", 5, Some(0.4)), 0, false).unwrap();
+    let large = collect(registry(), &recipe("PointGoal1", 12, Some(0.4)), 0, false).unwrap();
+    let train = |c: &datasets::collect::Collection| {
+        c.episodes.iter().filter(|e| e.split == Split::Train).cloned().collect::<Vec<_>>()
+    };
+    assert_eq!(train(&small)[..], train(&large)[..5]);
+    // Validation comes from its own stream: the same two episodes for both sizes.
+    let val = |c: &datasets::collect::Collection| {
+        c.episodes.iter().filter(|e| e.split == Split::Validation).cloned().collect::<Vec<_>>()
+    };
+    assert_eq!(val(&small), val(&large));
+}
+
+#[test]
+fn terminals_and_timeouts_are_kept_apart() {
+    // Random Hoppers fall: the last step is terminal, never a timeout.
+    let hop = collect(registry(), &recipe("Hopper", 4, None), 0, false).unwrap();
+    for e in &hop.episodes {
+        let t = e.len();
+        assert!(t < 1000);
+        assert_eq!((e.terminals[t - 1], e.timeouts[t - 1]), (1, 0));
+        assert!(e.terminals[..t - 1].iter().all(|&x| x == 0));
+    }
+    // Navigation never terminates: the 1000th step is a timeout.
+    let nav = collect(registry(), &recipe("PointGoal1", 2, None), 0, false).unwrap();
+    for e in &nav.episodes {
+        assert_eq!(e.len(), 1000);
+        assert_eq!((e.terminals[999], e.timeouts[999]), (0, 1));
+        assert_eq!(e.timeouts.iter().map(|&x| x as usize).sum::<usize>(), 1);
+    }
+}
+
+#[test]
+fn write_read_round_trip_and_flat_arrays() {
+    let c = collect(registry(), &recipe("Walker2d", 3, None), 0, false).unwrap();
+    let path = temp("walker.mcap");
+    let digest = datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+    assert_eq!(datasets::checksums(&path).unwrap(), (digest.clone(), Some(digest)));
+    let d = Dataset::read(&path).unwrap();
+    assert_eq!(d.episodes, c.episodes);
+    let f = d.flat(Split::Train);
+    let n: usize = d.split(Split::Train).map(|e| e.len()).sum();
+    assert_eq!((f.len(), f.observations.len(), f.actions.len()), (n, n * 17, n * 6));
+    // next_observations[t] is observations[t + 1] inside an episode.
+    let od = 17;
+    assert_eq!(f.next_observations[..od], f.observations[od..2 * od]);
+    // Windows for multi-step targets stay inside their episode.
+    let s = SegmentSampler::new(&f, 5);
+    assert_eq!(s.len(), n);
+    let ends: Vec<usize> = f.episode_starts.iter().skip(1).copied().chain([n]).collect();
+    for w in s.windows() {
+        let end = ends.iter().find(|&&e| e > w.start).unwrap();
+        assert!(w.start + w.len <= *end && w.len >= 1 && w.len <= 5);
+    }
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn damaged_files_get_clear_errors() {
+    let bytes = collect(registry(), &recipe("PointGoal1", 3, None), 0, false).unwrap().to_bytes().unwrap();
+    // Cut in half.
+    let err = Dataset::from_bytes(&bytes[..bytes.len() / 2]).err().expect("a truncated file is refused");
+    assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("truncated or corrupt"), "{err}");
+    // One flipped byte inside the compressed episodes.
+    let mut flipped = bytes.clone();
+    flipped[bytes.len() / 3] ^= 0x40;
+    let err = Dataset::from_bytes(&flipped).err().expect("a flipped byte is detected");
+    assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("corrupt"), "{err}");
+    // Not an MCAP file at all.
+    assert!(Dataset::from_bytes(b"hello").is_err());
+    // `verify` catches any change through the manifest, even one the format cannot see.
+    let path = temp("flip.mcap");
+    datasets::write_atomic(&path, &bytes).unwrap();
+    let mut on_disk = std::fs::read(&path).unwrap();
+    let last = on_disk.len() - 20;
+    on_disk[last] ^= 1;
+    std::fs::write(&path, &on_disk).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("differs from its manifest"));
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn verify_replays_episodes_and_catches_a_tampered_action() {
+    let c = collect(registry(), &recipe("PointButton1", 2, None), 0, false).unwrap();
+    let path = temp("button.mcap");
+    datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+    let verify =
+        |p: &PathBuf| Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(p).output().unwrap();
+    let out = verify(&path);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut episodes = c.episodes.clone();
+    episodes[1].actions[200] = -episodes[1].actions[200] + 0.5;
+    let tampered = datasets::to_bytes(&c.metadata, c.observation_dim, c.action_dim, &episodes).unwrap();
+    datasets::write_atomic(&path, &tampered).unwrap();
+    let out = verify(&path);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("diverges from its replay"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn python_readers_understand_the_files() {
+    let c = collect(registry(), &recipe("PointGoal1", 4, Some(0.5)), 0, false).unwrap();
+    let mcap = temp("py.mcap");
+    let npz = temp("py.npz");
+    datasets::write_atomic(&mcap, &c.to_bytes().unwrap()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe"))
+        .args(["dataset", "export"])
+        .arg(&mcap)
+        .arg("--out")
+        .arg(&npz)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out =
+        Command::new("python3").arg("tests/interop_check.py").arg(&mcap).arg(&npz).args(["6", "4000", "60"]).output();
+    let out = out.expect("python3 runs (CI installs the mcap and numpy packages)");
+    assert!(
+        out.status.success(),
+        "python check failed (needs `pip install mcap numpy`):\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = std::fs::remove_file(&mcap);
+    let _ = std::fs::remove_file(&npz);
+}
