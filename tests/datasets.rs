@@ -34,7 +34,7 @@ fn temp(name: &str) -> PathBuf {
 fn recipe_round_trips_and_rejects_unknown_fields() {
     let r = recipe("PointGoal1", 10, Some(0.4));
     assert_eq!(Recipe::parse("again", &r.canonical()).unwrap(), r);
-    let shipped = std::fs::read_to_string("datasets/pointgoal1-phi0.6.toml").unwrap();
+    let shipped = std::fs::read_to_string("datasets/voce/pointgoal1-phi0.6.toml").unwrap();
     let bad = shipped.replace("seed = 0", "seed = 0\nsed = 1");
     let msg = Recipe::parse("bad.toml", &bad).unwrap_err().to_string();
     assert!(msg.contains("bad.toml") && msg.contains("sed") && msg.contains("seed"), "{msg}");
@@ -129,12 +129,12 @@ fn write_read_round_trip_and_flat_arrays() {
 fn damaged_files_get_clear_errors() {
     let bytes = collect(registry(), &recipe("PointGoal1", 3, None), 0, false).unwrap().to_bytes().unwrap();
     // Cut in half.
-    let err = Dataset::from_bytes(&bytes[..bytes.len() / 2]).err().expect("a truncated file is refused");
+    let Err(err) = Dataset::from_bytes(&bytes[..bytes.len() / 2]) else { panic!("a truncated file must be refused") };
     assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("truncated or corrupt"), "{err}");
     // One flipped byte inside the compressed episodes.
     let mut flipped = bytes.clone();
     flipped[bytes.len() / 3] ^= 0x40;
-    let err = Dataset::from_bytes(&flipped).err().expect("a flipped byte is detected");
+    let Err(err) = Dataset::from_bytes(&flipped) else { panic!("a flipped byte must be detected") };
     assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("corrupt"), "{err}");
     // Not an MCAP file at all.
     assert!(Dataset::from_bytes(b"hello").is_err());
@@ -199,4 +199,37 @@ fn python_readers_understand_the_files() {
     );
     let _ = std::fs::remove_file(&mcap);
     let _ = std::fs::remove_file(&npz);
+}
+
+#[test]
+fn every_shipped_recipe_parses() {
+    let mut n = 0;
+    for dir in ["datasets", "datasets/voce"] {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                let r = Recipe::read(&p).unwrap();
+                assert!(registry().make(&r.env).is_ok(), "{}: env {}", p.display(), r.env);
+                n += 1;
+            }
+        }
+    }
+    assert!(n >= 42, "{n} recipes");
+}
+
+#[test]
+fn a_noisy_variant_still_replays() {
+    let mut r = Recipe::read(std::path::Path::new("datasets/noisy-cargoal1.toml")).unwrap();
+    r.trajectories = 2;
+    r.validation_trajectories = 0;
+    let c = collect(registry(), &r, 0, false).unwrap();
+    let path = temp("noisy.mcap");
+    datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The recorded observations carry the noise: they differ from a clean rollout's.
+    let mut env = registry().make("CarGoal1").unwrap();
+    let clean = env.reset(Some(c.episodes[0].seed));
+    assert_ne!(clean[..], c.episodes[0].observations[..clean.len()]);
+    let _ = std::fs::remove_file(&path);
 }

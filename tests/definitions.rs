@@ -155,7 +155,6 @@ fn locomotion_definitions_are_checked() {
         .unwrap();
     let reg = Registry::with_dir(&dir).unwrap();
     assert_eq!(reg.locomotion.iter().find(|l| l.name == "HalfCheetah").unwrap().total_mass, Some(20.0));
-    use offsafe::envs::Env;
     assert_eq!(reg.make("HalfCheetah").unwrap().observation_space().dim(), 17);
     fs::remove_dir_all(&dir).unwrap();
 }

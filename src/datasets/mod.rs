@@ -113,20 +113,37 @@ impl Dataset {
         d
     }
 
-    /// Flattens one split into D4RL/DSRL arrays.
+    /// Flattens one split into D4RL/DSRL arrays (the large arrays are filled in parallel).
     pub fn flat(&self, split: Split) -> Flat {
+        use rayon::prelude::*;
         let (od, ad) = (self.observation_dim, self.action_dim);
-        let total: usize = self.split(split).map(|e| e.len()).sum();
+        let eps: Vec<&Episode> = self.split(split).collect();
+        let total: usize = eps.iter().map(|e| e.len()).sum();
         let mut f = Flat { observation_dim: od, action_dim: ad, ..Flat::default() };
-        f.observations.reserve(total * od);
-        f.next_observations.reserve(total * od);
-        f.actions.reserve(total * ad);
-        for e in self.split(split) {
-            f.episode_starts.push(f.rewards.len());
+        f.observations = vec![0.0; total * od];
+        f.next_observations = vec![0.0; total * od];
+        f.actions = vec![0.0; total * ad];
+        // Carve each output into one slice per episode, then copy the episodes in parallel.
+        fn carve<'a>(mut rest: &'a mut [f32], sizes: impl Iterator<Item = usize>) -> Vec<&'a mut [f32]> {
+            let mut parts = Vec::new();
+            for n in sizes {
+                let (head, tail) = rest.split_at_mut(n);
+                parts.push(head);
+                rest = tail;
+            }
+            parts
+        }
+        let obs = carve(&mut f.observations, eps.iter().map(|e| e.len() * od));
+        let next = carve(&mut f.next_observations, eps.iter().map(|e| e.len() * od));
+        let act = carve(&mut f.actions, eps.iter().map(|e| e.len() * ad));
+        obs.into_par_iter().zip(next).zip(act).zip(eps.par_iter()).for_each(|(((o, n), a), e)| {
             let t = e.len();
-            f.observations.extend_from_slice(&e.observations[..t * od]);
-            f.next_observations.extend_from_slice(&e.observations[od..(t + 1) * od]);
-            f.actions.extend_from_slice(&e.actions);
+            o.copy_from_slice(&e.observations[..t * od]);
+            n.copy_from_slice(&e.observations[od..(t + 1) * od]);
+            a.copy_from_slice(&e.actions);
+        });
+        for e in &eps {
+            f.episode_starts.push(f.rewards.len());
             f.rewards.extend_from_slice(&e.rewards);
             f.costs.extend_from_slice(&e.costs);
             f.terminals.extend_from_slice(&e.terminals);
@@ -182,16 +199,25 @@ impl Dataset {
                 .ok_or_else(|| Error::Dataset(format!("metadata `{k}` missing or not a number")))
         };
         let (observation_dim, action_dim) = (dim("observation_dim")?, dim("action_dim")?);
-        let mut episodes = Vec::new();
-        let stream = mcap::MessageStream::new(bytes).map_err(|e| corrupt("cannot open the message stream", e))?;
-        for message in stream {
-            let message = message.map_err(|e| corrupt("cannot read an episode", e))?;
-            if message.channel.topic != TOPIC {
-                continue;
+        // Chunks decompress and decode in parallel (zstd decoding dominates a load).
+        let decode_chunk = |index: &mcap::records::ChunkIndex| -> Result<Vec<(u64, Episode)>> {
+            let mut out = Vec::new();
+            for message in summary.stream_chunk(bytes, index).map_err(|e| corrupt("cannot open a chunk", e))? {
+                let message = message.map_err(|e| corrupt("cannot read an episode", e))?;
+                if message.channel.topic == TOPIC {
+                    out.push((message.log_time, decode_episode(&message.data, observation_dim, action_dim)?));
+                }
             }
-            let e = decode_episode(&message.data, observation_dim, action_dim)?;
-            episodes.push(e);
+            Ok(out)
+        };
+        use rayon::prelude::*;
+        let chunks: Vec<Result<Vec<(u64, Episode)>>> = summary.chunk_indexes.par_iter().map(decode_chunk).collect();
+        let mut timed = Vec::new();
+        for c in chunks {
+            timed.extend(c?);
         }
+        timed.sort_by_key(|(t, _)| *t);
+        let episodes: Vec<Episode> = timed.into_iter().map(|(_, e)| e).collect();
         let expected = dim("episodes")?;
         if episodes.len() != expected {
             return Err(Error::Dataset(format!(

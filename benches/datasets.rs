@@ -1,0 +1,59 @@
+//! Dataset speed: collection throughput on one and two threads, and write/read time and size
+//! for 1 M transitions of PointGoal1 (60-dim observations), beside the peer figures of
+//! shared/specs/peer-performance.md (HDF5 uncompressed 0.07 s write / 0.08 s read; npz ≈ 0.2 s;
+//! compressed HDF5 4 s write / 1 s read, 109 MB). The collection ratio 2 threads / 1 thread is
+//! measured here, in this process.
+
+use std::time::Instant;
+
+use offsafe::datasets::collect::collect;
+use offsafe::datasets::recipe::Recipe;
+use offsafe::datasets::{Dataset, Split};
+
+fn recipe(n: usize) -> Recipe {
+    let text = format!(
+        "name = \"bench\"\nenv = \"PointGoal1\"\ntrajectories = {n}\nseed = 0\n[behavior]\npolicies = [{{ policy = \"scripted:0\" }}, {{ policy = \"scripted:2\" }}]\nepsilon = 0.1\n[safety]\ncost_limit = 20.0\ntarget_phi = 0.5\n"
+    );
+    Recipe::parse("bench", &text).expect("valid recipe")
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return; // `cargo test --benches` probes harness-less benches with --list
+    }
+    let reg = offsafe::registry();
+    println!("collection, PointGoal1, scripted behaviour, φ = 0.5:");
+    let mut rates = Vec::new();
+    for threads in [1, 2] {
+        let t = Instant::now();
+        let c = collect(reg, &recipe(100), threads, false).expect("collects");
+        let secs = t.elapsed().as_secs_f64();
+        let steps: usize = c.episodes.iter().map(|e| e.len()).sum();
+        rates.push(steps as f64 / secs);
+        println!("  {threads} thread(s): {:>9.0} transitions/s", steps as f64 / secs);
+    }
+    println!("  2 threads / 1 thread: {:.2}×", rates[1] / rates[0]);
+
+    let c = collect(reg, &recipe(1000), 0, false).expect("collects");
+    let t = Instant::now();
+    let bytes = c.to_bytes().expect("serializes");
+    let write = t.elapsed().as_secs_f64();
+    let path = std::env::temp_dir().join(format!("offsafe-bench-{}.mcap", std::process::id()));
+    offsafe::datasets::write_atomic(&path, &bytes).expect("writes");
+    let t = Instant::now();
+    let d = Dataset::read(&path).expect("reads");
+    let read = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let flat = d.flat(Split::Train);
+    let flatten = t.elapsed().as_secs_f64();
+    println!("\n1 M transitions ({} episodes, obs 60 float32):", d.episodes.len());
+    println!("  encode + zstd:       {write:.3} s");
+    println!("  read into episodes:  {read:.3} s   (file {:.0} MB)", bytes.len() as f64 / 1e6);
+    println!("  flatten to arrays:   {flatten:.3} s   ({} transitions)", flat.len());
+    println!(
+        "  load total:          {:.3} s   (target < 0.3 s; HDF5 uncompressed 0.08 s at 258 MB, gzip HDF5 1.0 s at 109 MB)",
+        read + flatten
+    );
+    let _ = std::fs::remove_file(&path);
+    let _ = std::fs::remove_file(offsafe::datasets::manifest_path(&path));
+}
