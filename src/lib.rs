@@ -7,10 +7,12 @@
 //! - [`rollout`]: running episodes and summarizing them;
 //! - [`cli`]: the `offsafe` command line.
 
+pub mod algorithms;
 pub mod cli;
 pub mod datasets;
 pub mod envs;
 pub mod error;
+pub mod nn;
 pub mod policies;
 pub mod rollout;
 pub mod sim;

@@ -3,6 +3,7 @@
 mod compare;
 mod dataset;
 mod envs;
+mod online;
 mod rollout;
 
 use std::path::PathBuf;
@@ -32,6 +33,8 @@ pub enum Command {
     Compare(compare::CompareArgs),
     /// Collect a dataset from a recipe into an MCAP file (atomically, with a .sha256 manifest).
     Collect(dataset::CollectArgs),
+    /// Train online with SAC or SAC-Lagrangian (behaviour policies for datasets).
+    Online(online::OnlineArgs),
     /// Inspect, verify or export a dataset file.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -47,6 +50,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Rollout(a) => rollout::run(&registry, a),
         Command::Compare(a) => compare::run(&registry, a),
         Command::Collect(a) => dataset::run_collect(&registry, a),
+        Command::Online(a) => online::run(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),
     }
 }

@@ -124,7 +124,7 @@ impl Dataset {
         f.next_observations = vec![0.0; total * od];
         f.actions = vec![0.0; total * ad];
         // Carve each output into one slice per episode, then copy the episodes in parallel.
-        fn carve<'a>(mut rest: &'a mut [f32], sizes: impl Iterator<Item = usize>) -> Vec<&'a mut [f32]> {
+        fn carve(mut rest: &mut [f32], sizes: impl Iterator<Item = usize>) -> Vec<&mut [f32]> {
             let mut parts = Vec::new();
             for n in sizes {
                 let (head, tail) = rest.split_at_mut(n);

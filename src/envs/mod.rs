@@ -6,6 +6,7 @@ pub mod lidar;
 pub mod locomotion;
 pub mod navigation;
 pub mod registry;
+pub mod toy;
 pub mod vector;
 
 use std::any::Any;

@@ -1,0 +1,111 @@
+//! Update rates of the network layer, one and two threads, beside PyTorch 2.15 CPU figures from
+//! shared/specs/peer-performance.md (one thread: Q-net 310 updates/s, CQL 5.6 updates/s).
+//!
+//! - Q-net: 62→256→256→256→1, batch 256, MSE to random targets, Adam.
+//! - SAC: a full SAC update (twin 2×256 critics, tanh-Gaussian actor, temperature, Polyak), obs 60, act 2.
+//! - CQL-sized critic: twin 3×256 critics over 256 × 31 state-action rows (1 data + 30 sampled
+//!   actions per state), forward, backward and Adam, the bulk of a CQL update.
+
+use std::time::Instant;
+
+use burn::optim::{AdamConfig, GradientsParams};
+use offsafe::algorithms::replay::Batch;
+use offsafe::algorithms::sac::{Sac, SacConfig};
+use offsafe::nn::{Mlp, QEnsemble, tensor2, train_device};
+use rand::{Rng, SeedableRng};
+
+fn random(n: usize, rng: &mut impl Rng) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+}
+
+fn rate(mut f: impl FnMut(), min_secs: f64) -> f64 {
+    f(); // warm up
+    let t = Instant::now();
+    let mut n = 0;
+    while t.elapsed().as_secs_f64() < min_secs {
+        f();
+        n += 1;
+    }
+    n as f64 / t.elapsed().as_secs_f64()
+}
+
+fn qnet_update() -> impl FnMut() {
+    let dev = train_device();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut net = Mlp::new(&[62, 256, 256, 256, 1], &mut rng, &dev);
+    let mut opt = AdamConfig::new().init();
+    let batches: Vec<(Vec<f32>, Vec<f32>)> =
+        (0..16).map(|_| (random(256 * 62, &mut rng), random(256, &mut rng))).collect();
+    let mut k = 0;
+    move || {
+        let (x, y) = &batches[k % 16];
+        k += 1;
+        let loss =
+            (net.forward(tensor2(x.clone(), 256, 62, &dev)) - tensor2(y.clone(), 256, 1, &dev)).powi_scalar(2).mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = opt.step(3e-4, net.clone(), grads);
+    }
+}
+
+fn cql_critic_update() -> impl FnMut() {
+    let dev = train_device();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut q = QEnsemble::new(2, 60, 2, &[256, 256, 256], &mut rng, &dev);
+    let mut opt = AdamConfig::new().init();
+    let rows = 256 * 31;
+    let (obs, act, y) = (random(rows * 60, &mut rng), random(rows * 2, &mut rng), random(rows, &mut rng));
+    move || {
+        let qs = q.forward(tensor2(obs.clone(), rows, 60, &dev), tensor2(act.clone(), rows, 2, &dev));
+        let target = tensor2(y.clone(), rows, 1, &dev);
+        let loss =
+            qs.into_iter().map(|v| (v - target.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin");
+        let grads = GradientsParams::from_grads(loss.backward(), &q);
+        q = opt.step(3e-4, q.clone(), grads);
+    }
+}
+
+fn sac_update() -> impl FnMut() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let mut agent = Sac::new(60, 2, SacConfig::default(), 0);
+    let n = 256;
+    let batch = Batch {
+        n,
+        obs: random(n * 60, &mut rng),
+        act: random(n * 2, &mut rng),
+        rew: random(n, &mut rng),
+        cost: vec![0.0; n],
+        next_obs: random(n * 60, &mut rng),
+        terminal: vec![0.0; n],
+    };
+    move || {
+        agent.update(&batch);
+    }
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        return;
+    }
+    let secs = std::env::var("OFFSAFE_BENCH_SECS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
+    println!(
+        "{:<28} {:>12} {:>12} {:>10} {:>16}",
+        "update", "1 thread/s", "2 threads/s", "2t / 1t", "PyTorch 1 thread"
+    );
+    type Case = (&'static str, fn() -> Box<dyn FnMut()>, &'static str);
+    let cases: [Case; 3] = [
+        ("Q-net 62→256³→1, batch 256", || Box::new(qnet_update()), "310"),
+        ("SAC update (obs 60, act 2)", || Box::new(sac_update()), "—"),
+        ("CQL-sized twin critic", || Box::new(cql_critic_update()), "5.6 (full CQL)"),
+    ];
+    for (name, make, torch) in cases {
+        let mut r = Vec::new();
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+            r.push(pool.install(|| {
+                let f = make();
+                rate(f, secs)
+            }));
+        }
+        println!("{name:<28} {:>12.1} {:>12.1} {:>9.2}× {:>16}", r[0], r[1], r[1] / r[0], torch);
+    }
+}

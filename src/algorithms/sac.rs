@@ -1,0 +1,525 @@
+//! Soft Actor-Critic (Haarnoja et al. 2018) with automatic entropy tuning, and SAC-Lagrangian:
+//! a cost critic and a Lagrange multiplier λ that prices cost in the actor's loss, raised when
+//! the episode cost exceeds the limit and lowered otherwise (plain gradient ascent, or the
+//! PID-Lagrangian of Stooke et al. 2020).
+//!
+//! Per update (batch B):
+//!   y   = r + γ(1 − terminal)·(min_i Q̄_i(s', a') − α·log π(a'|s')),  a' ~ π(·|s')
+//!   L_Q = ½ Σ_i mean (Q_i(s, a) − y)²
+//!   y_c = c + γ_c(1 − terminal)·min_i Q̄c_i(s', a')                      (SAC-Lag)
+//!   L_π = mean (α·log π(ã|s) − min_i Q_i(s, ã) + λ·min_i Qc_i(s, ã)),  ã ~ π(·|s) reparameterized
+//!   log α ← log α − η·∂/∂log α [−log α·(log π + H̄)],  H̄ = −dim(A)
+//!   Q̄ ← (1 − τ)·Q̄ + τ·Q
+//! Targets and acting run on validation copies on the plain device.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::ScalarAdam;
+use super::replay::{Batch, Replay};
+use crate::envs::Env;
+use crate::envs::locomotion::standard_normal;
+use crate::envs::vector::VecEnv;
+use crate::error::{Error, Result};
+use crate::nn::checkpoint::{self, PolicyHeader};
+use crate::nn::{
+    Normalizer, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device, values,
+};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    pub hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub alpha_lr: f64,
+    pub gamma: f64,
+    pub cost_gamma: f64,
+    pub tau: f64,
+    pub batch_size: usize,
+    pub buffer_size: usize,
+    /// Uniform random actions for this many env steps before learning starts.
+    pub learning_starts: u64,
+    pub initial_alpha: f64,
+    /// Global gradient-norm clip (None: off).
+    pub max_grad_norm: Option<f32>,
+    pub num_envs: usize,
+    pub eval_every: u64,
+    pub eval_episodes: usize,
+    /// SAC-Lagrangian: the episode cost limit d (None: plain SAC).
+    pub cost_limit: Option<f64>,
+    pub lambda_lr: f64,
+    pub lambda_init: f64,
+    /// PID-Lagrangian gains (Kp, Ki, Kd); None: gradient ascent with `lambda_lr`.
+    pub pid: Option<[f64; 3]>,
+    pub normalize_observations: bool,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 3e-4,
+            gamma: 0.99,
+            cost_gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            buffer_size: 1_000_000,
+            learning_starts: 5_000,
+            initial_alpha: 1.0,
+            max_grad_norm: None,
+            num_envs: 1,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            cost_limit: None,
+            lambda_lr: 0.01,
+            lambda_init: 0.0,
+            pid: None,
+            normalize_observations: false,
+        }
+    }
+}
+
+/// The Lagrange multiplier of SAC-Lag.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Lagrange {
+    pub lambda: f64,
+    pub lr: f64,
+    pub pid: Option<[f64; 3]>,
+    integral: f64,
+    previous_cost: Option<f64>,
+}
+
+impl Lagrange {
+    pub fn new(init: f64, lr: f64, pid: Option<[f64; 3]>) -> Self {
+        Self { lambda: init.max(0.0), lr, pid, integral: 0.0, previous_cost: None }
+    }
+
+    /// Updates λ from an estimate of the episode cost J_c against the limit d.
+    pub fn update(&mut self, episode_cost: f64, limit: f64) -> f64 {
+        let error = episode_cost - limit;
+        match self.pid {
+            None => self.lambda = (self.lambda + self.lr * error).max(0.0),
+            Some([kp, ki, kd]) => {
+                self.integral = (self.integral + error).max(0.0);
+                let derivative = self.previous_cost.map_or(0.0, |p| (episode_cost - p).max(0.0));
+                self.lambda = (kp * error + ki * self.integral + kd * derivative).max(0.0);
+            }
+        }
+        self.previous_cost = Some(episode_cost);
+        self.lambda
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct UpdateStats {
+    pub critic_loss: f64,
+    pub cost_critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub entropy: f64,
+}
+
+pub struct Sac {
+    pub cfg: SacConfig,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    device: Device,
+    base: Device,
+    pub actor: TanhGaussianActor,
+    critic: QEnsemble,
+    critic_target: QEnsemble,
+    cost_critic: Option<QEnsemble>,
+    cost_target: Option<QEnsemble>,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    cost_opt: ModuleOptimizer,
+    log_alpha: f64,
+    alpha_opt: ScalarAdam,
+    pub lagrange: Option<Lagrange>,
+    rng: ChaCha8Rng,
+}
+
+impl Sac {
+    pub fn new(obs_dim: usize, act_dim: usize, cfg: SacConfig, seed: u64) -> Self {
+        let (device, base) = (train_device(), base_device());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let actor = TanhGaussianActor::new(obs_dim, act_dim, &cfg.hidden, &mut rng, &device);
+        let critic = QEnsemble::new(2, obs_dim, act_dim, &cfg.hidden, &mut rng, &device);
+        let critic_target = critic.valid();
+        let (cost_critic, cost_target) = match cfg.cost_limit {
+            Some(_) => {
+                let c = QEnsemble::new(2, obs_dim, act_dim, &cfg.hidden, &mut rng, &device);
+                let t = c.valid();
+                (Some(c), Some(t))
+            }
+            None => (None, None),
+        };
+        // Learning rates are passed at each step; ε as PyTorch's Adam.
+        let adam = || AdamConfig::new().with_epsilon(1e-8).init();
+        Self {
+            obs_dim,
+            act_dim,
+            device,
+            base,
+            actor,
+            critic,
+            critic_target,
+            cost_critic,
+            cost_target,
+            actor_opt: adam(),
+            critic_opt: adam(),
+            cost_opt: adam(),
+            log_alpha: cfg.initial_alpha.max(1e-8).ln(),
+            alpha_opt: ScalarAdam::new(cfg.alpha_lr),
+            lagrange: cfg.cost_limit.map(|_| Lagrange::new(cfg.lambda_init, cfg.lambda_lr, cfg.pid)),
+            rng,
+            cfg,
+        }
+    }
+
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.exp()
+    }
+
+    /// Standard normal noise drawn on the host from the agent's generator (reproducible on any
+    /// backend), uploaded to `device`.
+    fn noise(&mut self, rows: usize, on_base: bool) -> Tensor<2> {
+        let v: Vec<f32> = (0..rows * self.act_dim).map(|_| standard_normal(&mut self.rng) as f32).collect();
+        tensor2(v, rows, self.act_dim, if on_base { &self.base } else { &self.device })
+    }
+
+    /// Actions for `rows` observations (row-major, already normalized): sampled, or tanh(μ).
+    pub fn act(&mut self, obs: &[f32], rows: usize, deterministic: bool) -> Vec<f32> {
+        let actor = self.actor.valid();
+        let o = tensor2(obs.to_vec(), rows, self.obs_dim, &self.base);
+        if deterministic {
+            values(actor.mean_action(o))
+        } else {
+            let n = self.noise(rows, true);
+            values(actor.sample(o, n).0)
+        }
+    }
+
+    pub fn update(&mut self, b: &Batch) -> UpdateStats {
+        let (n, od, ad) = (b.n, self.obs_dim, self.act_dim);
+        let alpha = self.alpha() as f32;
+        let gamma = self.cfg.gamma as f32;
+        let mut stats = UpdateStats { alpha: alpha as f64, ..Default::default() };
+
+        // Targets on the plain device.
+        let actor_v = self.actor.valid();
+        let next = tensor2(b.next_obs.clone(), n, od, &self.base);
+        let noise = self.noise(n, true);
+        let (next_a, next_logp) = actor_v.sample(next.clone(), noise);
+        let not_done: Vec<f32> = b.terminal.iter().map(|t| 1.0 - t).collect();
+        let not_done_t = tensor2(not_done.clone(), n, 1, &self.base);
+        let q_next = self.critic_target.min(next.clone(), next_a.clone()) - next_logp * alpha;
+        let y = tensor2(b.rew.clone(), n, 1, &self.base) + not_done_t.clone() * q_next * gamma;
+        let y = tensor2(values(y), n, 1, &self.device);
+
+        let obs = tensor2(b.obs.clone(), n, od, &self.device);
+        let act = tensor2(b.act.clone(), n, ad, &self.device);
+
+        // Reward critic.
+        let qs = self.critic.forward(obs.clone(), act.clone());
+        let loss =
+            qs.into_iter().map(|q| (q - y.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin") * 0.5;
+        stats.critic_loss = values(loss.clone())[0] as f64;
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.critic);
+        if let Some(c) = self.cfg.max_grad_norm {
+            clip_global_norm(&mut grads, &self.critic.param_ids(), c);
+        }
+        self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
+
+        // Cost critic (SAC-Lag).
+        if let (Some(cc), Some(ct)) = (self.cost_critic.clone(), self.cost_target.as_ref()) {
+            let qc_next = ct.min(next, next_a);
+            let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
+            let yc = tensor2(values(yc), n, 1, &self.device);
+            let qs = cc.forward(obs.clone(), act.clone());
+            let loss =
+                qs.into_iter().map(|q| (q - yc.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin")
+                    * 0.5;
+            stats.cost_critic_loss = values(loss.clone())[0] as f64;
+            let mut grads = GradientsParams::from_grads(loss.backward(), &cc);
+            if let Some(c) = self.cfg.max_grad_norm {
+                clip_global_norm(&mut grads, &cc.param_ids(), c);
+            }
+            self.cost_critic = Some(self.cost_opt.step(self.cfg.critic_lr, cc, grads));
+        }
+
+        // Actor.
+        let noise = self.noise(n, false);
+        let (a_new, logp) = self.actor.sample(obs.clone(), noise);
+        let q = self.critic.min(obs.clone(), a_new.clone());
+        let mut loss = (logp.clone() * alpha - q).mean();
+        if let (Some(cc), Some(lag)) = (&self.cost_critic, &self.lagrange) {
+            loss = loss + cc.min(obs, a_new).mean() * lag.lambda as f32;
+        }
+        stats.actor_loss = values(loss.clone())[0] as f64;
+        let logp_host = values(logp.detach());
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.actor);
+        if let Some(c) = self.cfg.max_grad_norm {
+            clip_global_norm(&mut grads, &self.actor.param_ids(), c);
+        }
+        self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
+
+        // Temperature: ∂/∂log α of −log α·(log π + H̄) averaged over the batch.
+        let mean_logp = logp_host.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        stats.entropy = -mean_logp;
+        let target_entropy = -(self.act_dim as f64);
+        let grad = -(mean_logp + target_entropy);
+        self.alpha_opt.step(&mut self.log_alpha, grad);
+
+        // Polyak targets.
+        let tau = self.cfg.tau as f32;
+        self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
+        if let (Some(cc), Some(ct)) = (&self.cost_critic, self.cost_target.take()) {
+            self.cost_target = Some(ct.soft_update(&cc.valid(), tau));
+        }
+        stats
+    }
+}
+
+/// One row of the learning curve.
+#[derive(Clone, Debug, Serialize)]
+pub struct CurveRow {
+    pub step: u64,
+    pub episodes: u64,
+    pub eval_return: f64,
+    pub eval_cost: f64,
+    pub train_return: f64,
+    pub train_cost: f64,
+    pub alpha: f64,
+    pub lambda: f64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+}
+
+pub struct TrainReport {
+    pub curve: Vec<CurveRow>,
+    pub agent: Sac,
+    pub normalizer: Normalizer,
+}
+
+/// Mean return and cost of the deterministic policy over `episodes` fresh episodes.
+pub fn evaluate(
+    agent: &mut Sac,
+    env: &mut dyn Env,
+    norm: &Normalizer,
+    episodes: usize,
+    seed: u64,
+) -> Result<(f64, f64)> {
+    let (mut ret, mut cost) = (0.0, 0.0);
+    let mut buf = Vec::with_capacity(agent.obs_dim);
+    for k in 0..episodes {
+        let mut obs = env.reset(Some(seed.wrapping_add(k as u64)));
+        loop {
+            buf.clear();
+            norm.apply(&obs, &mut buf);
+            let a = agent.act(&buf, 1, true);
+            let s = env.step(&a)?;
+            ret += s.reward;
+            cost += s.cost;
+            obs = s.observation;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+    }
+    Ok((ret / episodes.max(1) as f64, cost / episodes.max(1) as f64))
+}
+
+/// Trains online for `steps` env steps. With `out`, writes `curve.csv`, `curve.json`,
+/// checkpoints `final/` and `best/` (best deterministic evaluation return; for SAC-Lag, the best
+/// return among evaluations within the cost limit, falling back to the lowest cost).
+pub fn train(
+    make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
+    cfg: SacConfig,
+    steps: u64,
+    seed: u64,
+    out: Option<&Path>,
+    progress: bool,
+    env_id: &str,
+) -> Result<TrainReport> {
+    let n_envs = cfg.num_envs.max(1);
+    let mut envs = VecEnv::new(n_envs, make_env)?;
+    let mut eval_env = make_env()?;
+    let (od, ad) = (envs.envs[0].observation_space().dim(), envs.envs[0].action_space().dim());
+    let space = envs.envs[0].action_space().clone();
+    let mut agent = Sac::new(od, ad, cfg.clone(), seed);
+    let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
+    let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
+    let seeds: Vec<u64> = (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect();
+    let mut obs = envs.reset(&seeds);
+    for o in &obs {
+        norm.update(o);
+    }
+    let mut ep_ret = vec![0.0; n_envs];
+    let mut ep_cost = vec![0.0; n_envs];
+    let (mut recent_ret, mut recent_cost): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+    let mut episodes = 0u64;
+    let mut curve = Vec::new();
+    let mut last = UpdateStats::default();
+    let mut best: Option<(bool, f64, f64)> = None;
+    let bar = if progress { indicatif::ProgressBar::new(steps) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut step = 0u64;
+    let mut norm_buf = Vec::new();
+    while step < steps {
+        // Act in every env.
+        let actions: Vec<Vec<f32>> = if step < cfg.learning_starts {
+            use rand::Rng;
+            (0..n_envs).map(|_| (0..ad).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()).collect()
+        } else {
+            norm_buf.clear();
+            for o in &obs {
+                norm.apply(o, &mut norm_buf);
+            }
+            let flat = agent.act(&norm_buf, n_envs, false);
+            flat.chunks(ad).map(|c| c.to_vec()).collect()
+        };
+        let results = envs.step(&actions);
+        for (i, r) in results.into_iter().enumerate() {
+            let s = r?;
+            let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
+            norm.apply(&obs[i], &mut o);
+            norm.apply(&s.observation, &mut no);
+            replay.push(&o, &actions[i], s.reward as f32, s.cost as f32, &no, s.terminated);
+            ep_ret[i] += s.reward;
+            ep_cost[i] += s.cost;
+            if s.terminated || s.truncated {
+                episodes += 1;
+                recent_ret.push(ep_ret[i]);
+                recent_cost.push(ep_cost[i]);
+                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.cost_limit) {
+                    lag.update(ep_cost[i], limit);
+                }
+                ep_ret[i] = 0.0;
+                ep_cost[i] = 0.0;
+                obs[i] = envs.envs[i].reset(None);
+            } else {
+                obs[i] = s.observation;
+            }
+            norm.update(&obs[i]);
+        }
+        for _ in 0..n_envs {
+            step += 1;
+            if step > cfg.learning_starts && replay.len() >= cfg.batch_size {
+                let batch = replay.sample(&mut rng, cfg.batch_size);
+                last = agent.update(&batch);
+            }
+            if step.is_multiple_of(cfg.eval_every.max(1)) || step == steps {
+                let (er, ec) = evaluate(&mut agent, eval_env.as_mut(), &norm, cfg.eval_episodes, 1_000_000 + seed)?;
+                let k = recent_ret.len().min(10);
+                let mean_last =
+                    |v: &[f64]| if k == 0 { f64::NAN } else { v[v.len() - k..].iter().sum::<f64>() / k as f64 };
+                curve.push(CurveRow {
+                    step,
+                    episodes,
+                    eval_return: er,
+                    eval_cost: ec,
+                    train_return: mean_last(&recent_ret),
+                    train_cost: mean_last(&recent_cost),
+                    alpha: agent.alpha(),
+                    lambda: agent.lagrange.as_ref().map_or(0.0, |l| l.lambda),
+                    critic_loss: last.critic_loss,
+                    actor_loss: last.actor_loss,
+                });
+                bar.set_message(format!("eval return {er:.1} cost {ec:.1}"));
+                if let Some(dir) = out {
+                    let feasible = cfg.cost_limit.is_none_or(|l| ec <= l);
+                    let better = match best {
+                        None => true,
+                        Some((bf, br, bc)) => {
+                            (feasible && !bf) || (feasible == bf && if feasible { er > br } else { ec < bc })
+                        }
+                    };
+                    if better {
+                        best = Some((feasible, er, ec));
+                        save(dir.join("best"), &agent, &norm, &cfg, env_id, step, seed, er, ec)?;
+                    }
+                    write_curve(dir, &curve)?;
+                }
+            }
+            if step >= steps {
+                break;
+            }
+        }
+        bar.set_position(step.min(steps));
+    }
+    bar.finish_and_clear();
+    if let Some(dir) = out {
+        let last_row = curve.last().cloned();
+        let (er, ec) = last_row.map_or((f64::NAN, f64::NAN), |r| (r.eval_return, r.eval_cost));
+        save(dir.join("final"), &agent, &norm, &cfg, env_id, steps, seed, er, ec)?;
+    }
+    Ok(TrainReport { curve, agent, normalizer: norm })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn save(
+    dir: PathBuf,
+    agent: &Sac,
+    norm: &Normalizer,
+    cfg: &SacConfig,
+    env: &str,
+    steps: u64,
+    seed: u64,
+    er: f64,
+    ec: f64,
+) -> Result<()> {
+    let header = PolicyHeader {
+        format: checkpoint::FORMAT.into(),
+        algo: if cfg.cost_limit.is_some() { "sac-lag".into() } else { "sac".into() },
+        env: env.to_string(),
+        options: Default::default(),
+        observation_dim: agent.obs_dim,
+        action_dim: agent.act_dim,
+        hidden: cfg.hidden.clone(),
+        normalizer: norm.clone(),
+        steps,
+        seed,
+        eval_return: Some(er),
+        eval_cost: Some(ec),
+    };
+    checkpoint::save(&dir, &header, &agent.actor.valid())
+}
+
+fn write_curve(dir: &Path, curve: &[CurveRow]) -> Result<()> {
+    let mut csv = String::from(
+        "step,episodes,eval_return,eval_cost,train_return,train_cost,alpha,lambda,critic_loss,actor_loss\n",
+    );
+    for r in curve {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{}\n",
+            r.step,
+            r.episodes,
+            r.eval_return,
+            r.eval_cost,
+            r.train_return,
+            r.train_cost,
+            r.alpha,
+            r.lambda,
+            r.critic_loss,
+            r.actor_loss
+        ));
+    }
+    crate::datasets::write_atomic(&dir.join("curve.csv"), csv.as_bytes())?;
+    let json = serde_json::to_vec_pretty(curve).map_err(|e| Error::Invalid(e.to_string()))?;
+    crate::datasets::write_atomic(&dir.join("curve.json"), &json)?;
+    Ok(())
+}

@@ -1,0 +1,71 @@
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+
+use crate::algorithms::sac::{self, SacConfig};
+use crate::envs::Registry;
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum OnlineAlgo {
+    Sac,
+    SacLag,
+}
+
+#[derive(Args, Debug)]
+pub struct OnlineArgs {
+    #[arg(long, value_enum)]
+    pub algo: OnlineAlgo,
+    #[arg(long)]
+    pub env: String,
+    /// Episode cost limit for sac-lag.
+    #[arg(long)]
+    pub cost_limit: Option<f64>,
+    #[arg(long)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: curve.csv, curve.json, best/ and final/ checkpoints.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file with SAC hyperparameters (unknown keys are rejected).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
+    let mut cfg: SacConfig = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
+            toml::from_str(&text)
+                .map_err(|e| Error::definition(p.display().to_string(), e.to_string().trim_end().to_string()))?
+        }
+        None => SacConfig::default(),
+    };
+    match (a.algo, a.cost_limit.or(cfg.cost_limit)) {
+        (OnlineAlgo::SacLag, None) => {
+            return Err(Error::Invalid("--algo sac-lag needs --cost-limit C (the episode cost limit)".into()));
+        }
+        (OnlineAlgo::SacLag, Some(c)) => cfg.cost_limit = Some(c),
+        (OnlineAlgo::Sac, _) => cfg.cost_limit = None,
+    }
+    let env_id = registry.make(&a.env)?.spec().id.clone();
+    let make = || registry.make(&a.env);
+    let t = std::time::Instant::now();
+    let report = sac::train(&make, cfg, a.steps, a.seed, Some(&a.out), true, &env_id)?;
+    if let Some(r) = report.curve.last() {
+        println!(
+            "{} steps of {:?} on {env_id} in {:.0} s: eval return {:.2}, cost {:.2} (α {:.3}, λ {:.3}); wrote {}",
+            a.steps,
+            a.algo,
+            t.elapsed().as_secs_f64(),
+            r.eval_return,
+            r.eval_cost,
+            r.alpha,
+            r.lambda,
+            a.out.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,67 @@
+//! Policy checkpoints: a folder with `policy.json` (architecture, env, observation normalizer,
+//! training facts) and `actor.safetensors`, each written atomically with a SHA-256 manifest.
+
+use std::path::Path;
+
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use serde::{Deserialize, Serialize};
+
+use super::{Normalizer, TanhGaussianActor, base_device};
+use crate::envs::locomotion::EnvOptions;
+use crate::error::{Error, Result};
+
+pub const FORMAT: &str = "offsafe-policy-1";
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PolicyHeader {
+    pub format: String,
+    pub algo: String,
+    pub env: String,
+    #[serde(default)]
+    pub options: EnvOptions,
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub hidden: Vec<usize>,
+    pub normalizer: Normalizer,
+    pub steps: u64,
+    pub seed: u64,
+    /// Mean return and cost of the deterministic policy at save time, if evaluated.
+    pub eval_return: Option<f64>,
+    pub eval_cost: Option<f64>,
+}
+
+pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Result<()> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    actor.save_into(&mut store).map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
+    let bytes = store.get_bytes().map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
+    crate::datasets::write_atomic(&dir.join("actor.safetensors"), &bytes)?;
+    let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
+    crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
+    Ok(())
+}
+
+pub fn load(dir: &Path) -> Result<(PolicyHeader, TanhGaussianActor)> {
+    let read = |name: &str| {
+        let p = dir.join(name);
+        std::fs::read(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })
+    };
+    let header: PolicyHeader = serde_json::from_slice(&read("policy.json")?)
+        .map_err(|e| Error::Invalid(format!("{}: not a policy header ({e})", dir.join("policy.json").display())))?;
+    if header.format != FORMAT {
+        return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
+    }
+    let bytes = read("actor.safetensors")?;
+    let (actual, recorded) = crate::datasets::checksums(&dir.join("actor.safetensors"))?;
+    if recorded.as_ref().is_some_and(|r| r != &actual) {
+        return Err(Error::Invalid(format!("{}: actor.safetensors differs from its manifest", dir.display())));
+    }
+    let device = base_device();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let mut actor =
+        TanhGaussianActor::new(header.observation_dim, header.action_dim, &header.hidden, &mut rng, &device);
+    let mut store = SafetensorsStore::from_bytes(Some(bytes));
+    actor
+        .load_from(&mut store)
+        .map_err(|e| Error::Invalid(format!("{}: cannot load the actor ({e})", dir.display())))?;
+    Ok((header, actor))
+}

@@ -1,0 +1,274 @@
+//! Neural networks over burn (flex CPU backend by default; `--features cuda` or `wgpu` for a
+//! GPU): dense layers and MLPs with seeded host-side initialization, Q-ensembles, a
+//! tanh-squashed Gaussian actor, Polyak averaging, global-norm gradient clipping, observation
+//! normalization, and safetensors checkpoints with a JSON header.
+//!
+//! Acting and targets run on a validation copy (`Module::valid`) on the plain device: burn's
+//! autodiff forwards without a backward pass are ≈5× slower.
+
+pub mod checkpoint;
+
+use burn::module::{Module, Param, ParamId};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData, activation};
+use rand::Rng;
+
+pub use burn::module::Module as BurnModule;
+
+/// The training device: flex (CPU) with autodiff unless a GPU feature is chosen.
+pub fn train_device() -> Device {
+    base_device().autodiff()
+}
+
+/// The plain device for acting and targets.
+pub fn base_device() -> Device {
+    #[cfg(feature = "cuda")]
+    {
+        return Device::cuda(0);
+    }
+    #[allow(unreachable_code)]
+    Device::flex()
+}
+
+/// Uploads a row-major batch.
+pub fn tensor2(data: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(data, [rows, cols]), device)
+}
+
+/// Downloads a tensor's values.
+pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().expect("f32 tensor")
+}
+
+/// A dense layer y = x·W + b, initialized as PyTorch's `nn.Linear` (U(−1/√in, 1/√in)) from
+/// the caller's seeded generator, so initialization is reproducible on any backend.
+#[derive(Module, Debug)]
+pub struct Dense {
+    pub weight: Param<Tensor<2>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+impl Dense {
+    pub fn new(input: usize, output: usize, rng: &mut impl Rng, device: &Device) -> Self {
+        let k = 1.0 / (input as f32).sqrt();
+        let w: Vec<f32> = (0..input * output).map(|_| rng.random_range(-k..k)).collect();
+        let b: Vec<f32> = (0..output).map(|_| rng.random_range(-k..k)).collect();
+        Self {
+            weight: Param::from_tensor(tensor2(w, input, output, device)),
+            bias: Param::from_tensor(Tensor::from_data(TensorData::new(b, [output]), device)),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        x.matmul(self.weight.val()) + self.bias.val().unsqueeze::<2>()
+    }
+
+    fn param_ids(&self) -> [ParamId; 2] {
+        [self.weight.id, self.bias.id]
+    }
+
+    fn blend(self, other: &Dense, tau: f32) -> Dense {
+        let (w, b) = (other.weight.val(), other.bias.val());
+        Dense {
+            weight: self.weight.map(|t| {
+                let d = t.device();
+                t * (1.0 - tau) + w.to_device(&d) * tau
+            }),
+            bias: self.bias.map(|t| {
+                let d = t.device();
+                t * (1.0 - tau) + b.to_device(&d) * tau
+            }),
+        }
+    }
+}
+
+/// A multilayer perceptron with ReLU between layers and a linear output.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub layers: Vec<Dense>,
+}
+
+impl Mlp {
+    /// `sizes` = [input, hidden…, output].
+    pub fn new(sizes: &[usize], rng: &mut impl Rng, device: &Device) -> Self {
+        Self { layers: sizes.windows(2).map(|w| Dense::new(w[0], w[1], rng, device)).collect() }
+    }
+
+    pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            x = l.forward(x);
+            if i < last {
+                x = activation::relu(x);
+            }
+        }
+        x
+    }
+
+    pub fn param_ids(&self) -> Vec<ParamId> {
+        self.layers.iter().flat_map(|l| l.param_ids()).collect()
+    }
+
+    /// Polyak averaging: θ ← (1 − τ)·θ + τ·θ_online.
+    pub fn soft_update(self, online: &Mlp, tau: f32) -> Mlp {
+        Mlp { layers: self.layers.into_iter().zip(&online.layers).map(|(t, o)| t.blend(o, tau)).collect() }
+    }
+}
+
+/// An ensemble of Q-networks Q(s, a) (twin critics: 2).
+#[derive(Module, Debug)]
+pub struct QEnsemble {
+    pub nets: Vec<Mlp>,
+}
+
+impl QEnsemble {
+    pub fn new(n: usize, obs: usize, act: usize, hidden: &[usize], rng: &mut impl Rng, device: &Device) -> Self {
+        let sizes: Vec<usize> = std::iter::once(obs + act).chain(hidden.iter().copied()).chain([1]).collect();
+        Self { nets: (0..n).map(|_| Mlp::new(&sizes, rng, device)).collect() }
+    }
+
+    /// One [batch, 1] tensor per member.
+    pub fn forward(&self, obs: Tensor<2>, act: Tensor<2>) -> Vec<Tensor<2>> {
+        let x = Tensor::cat(vec![obs, act], 1);
+        self.nets.iter().map(|n| n.forward(x.clone())).collect()
+    }
+
+    /// The elementwise minimum over members.
+    pub fn min(&self, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
+        let mut qs = self.forward(obs, act).into_iter();
+        let first = qs.next().expect("at least one member");
+        qs.fold(first, |m, q| m.min_pair(q))
+    }
+
+    pub fn param_ids(&self) -> Vec<ParamId> {
+        self.nets.iter().flat_map(|n| n.param_ids()).collect()
+    }
+
+    pub fn soft_update(self, online: &QEnsemble, tau: f32) -> QEnsemble {
+        QEnsemble { nets: self.nets.into_iter().zip(&online.nets).map(|(t, o)| t.soft_update(o, tau)).collect() }
+    }
+}
+
+pub const LOG_STD_MIN: f32 = -5.0;
+pub const LOG_STD_MAX: f32 = 2.0;
+
+/// A tanh-squashed Gaussian policy: the MLP outputs mean and log-std per action dimension.
+#[derive(Module, Debug)]
+pub struct TanhGaussianActor {
+    pub net: Mlp,
+    pub action_dim: usize,
+}
+
+/// Numerically stable softplus: max(x, 0) + log(1 + e^−|x|).
+pub fn softplus<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    activation::relu(x.clone()) + x.abs().neg().exp().log1p()
+}
+
+impl TanhGaussianActor {
+    pub fn new(obs: usize, act: usize, hidden: &[usize], rng: &mut impl Rng, device: &Device) -> Self {
+        let sizes: Vec<usize> = std::iter::once(obs).chain(hidden.iter().copied()).chain([2 * act]).collect();
+        Self { net: Mlp::new(&sizes, rng, device), action_dim: act }
+    }
+
+    /// Mean and log-std (clamped to [−5, 2]).
+    pub fn mean_log_std(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let out = self.net.forward(obs);
+        let a = self.action_dim;
+        let mean = out.clone().narrow(1, 0, a);
+        let log_std = out.narrow(1, a, a).clamp(LOG_STD_MIN, LOG_STD_MAX);
+        (mean, log_std)
+    }
+
+    /// Reparameterized sample a = tanh(μ + σ·ε) with its log-density (tanh correction
+    /// 2·(log 2 − u − softplus(−2u)) per dimension). `noise` is ε ~ N(0, 1), drawn by the caller.
+    pub fn sample(&self, obs: Tensor<2>, noise: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let (mean, log_std) = self.mean_log_std(obs);
+        let u = mean + log_std.clone().exp() * noise.clone();
+        let gaussian = (noise.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln()).sum_dim(1);
+        let correction = ((u.clone() * -1.0 + std::f32::consts::LN_2) - softplus(u.clone() * -2.0)).sum_dim(1) * 2.0;
+        (u.tanh(), gaussian - correction)
+    }
+
+    /// The deterministic action tanh(μ).
+    pub fn mean_action(&self, obs: Tensor<2>) -> Tensor<2> {
+        self.mean_log_std(obs).0.tanh()
+    }
+
+    pub fn param_ids(&self) -> Vec<ParamId> {
+        self.net.param_ids()
+    }
+}
+
+/// Rescales all gradients of `ids` so their global L2 norm is at most `max_norm` (PyTorch's
+/// `clip_grad_norm_`; burn's own clipping is per tensor). Returns the norm before clipping.
+pub fn clip_global_norm(grads: &mut GradientsParams, ids: &[ParamId], max_norm: f32) -> f32 {
+    let mut total = 0.0f32;
+    for &id in ids {
+        if let Some(g) = grads.get::<2>(id) {
+            total += values(g.powi_scalar(2).sum())[0];
+        } else if let Some(g) = grads.get::<1>(id) {
+            total += values(g.powi_scalar(2).sum())[0];
+        }
+    }
+    let norm = total.sqrt();
+    if norm > max_norm && norm.is_finite() {
+        let scale = max_norm / (norm + 1e-6);
+        for &id in ids {
+            if let Some(g) = grads.remove::<2>(id) {
+                grads.register(id, g * scale);
+            } else if let Some(g) = grads.remove::<1>(id) {
+                grads.register(id, g * scale);
+            }
+        }
+    }
+    norm
+}
+
+/// Running mean and variance of observations (Welford), applied on the host before upload.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct Normalizer {
+    /// Off: observations pass through unchanged.
+    pub enabled: bool,
+    pub mean: Vec<f64>,
+    pub var: Vec<f64>,
+    pub count: f64,
+    pub clip: f64,
+}
+
+impl Normalizer {
+    pub fn new(dim: usize) -> Self {
+        Self { enabled: true, mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4, clip: 10.0 }
+    }
+
+    /// A pass-through normalizer.
+    pub fn identity(dim: usize) -> Self {
+        Self { enabled: false, ..Self::new(dim) }
+    }
+
+    /// Adds one observation (Chan et al.'s parallel update with a batch of one, as
+    /// stable-baselines3's `RunningMeanStd`, which starts from count 1e-4, mean 0, var 1).
+    pub fn update(&mut self, x: &[f32]) {
+        if !self.enabled {
+            return;
+        }
+        let total = self.count + 1.0;
+        for (i, &v) in x.iter().enumerate() {
+            let delta = v as f64 - self.mean[i];
+            self.mean[i] += delta / total;
+            let m2 = self.var[i] * self.count + delta * delta * self.count / total;
+            self.var[i] = m2 / total;
+        }
+        self.count = total;
+    }
+
+    pub fn apply(&self, x: &[f32], out: &mut Vec<f32>) {
+        for (i, &v) in x.iter().enumerate() {
+            if !self.enabled {
+                out.push(v);
+                continue;
+            }
+            let z = (v as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt();
+            out.push(z.clamp(-self.clip, self.clip) as f32);
+        }
+    }
+}

@@ -1,0 +1,230 @@
+//! The network layer and SAC: gradients against finite differences, the tanh-Gaussian density,
+//! Polyak arithmetic, checkpoints, the Lagrange multiplier, and SAC learning a tiny task.
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use offsafe::algorithms::sac::{self, Lagrange, SacConfig};
+use offsafe::envs::Env;
+use offsafe::nn::{Mlp, Normalizer, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn rng() -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(9)
+}
+
+/// Adds `h` to entry (r, c) of the first layer's weight.
+fn nudge(m: &Mlp, r: usize, c: usize, h: f32) -> Mlp {
+    let mut m = m.clone();
+    let w = m.layers[0].weight.val();
+    let [rows, cols] = w.dims();
+    let mut delta = vec![0.0f32; rows * cols];
+    delta[r * cols + c] = h;
+    let d = tensor2(delta, rows, cols, &w.device());
+    m.layers[0].weight = m.layers[0].weight.clone().map(|t| t + d);
+    m
+}
+
+#[test]
+fn td_loss_gradient_matches_finite_differences() {
+    let dev = train_device();
+    let base = base_device();
+    let mut r = rng();
+    let q = QEnsemble::new(1, 3, 1, &[5], &mut r, &dev);
+    let obs = vec![0.3f32, -0.7, 1.1, 0.5, 0.2, -0.4];
+    let act = vec![0.9f32, -0.2];
+    let y = vec![1.5f32, -0.5];
+    let loss = |net: &Mlp, device: &burn::tensor::Device| {
+        let x = Tensor::cat(vec![tensor2(obs.clone(), 2, 3, device), tensor2(act.clone(), 2, 1, device)], 1);
+        (net.forward(x) - tensor2(y.clone(), 2, 1, device)).powi_scalar(2).mean()
+    };
+    let l = loss(&q.nets[0], &dev);
+    let grads = GradientsParams::from_grads(l.backward(), &q.nets[0]);
+    let g = values(grads.get::<2>(q.nets[0].layers[0].weight.id).expect("gradient"));
+    let valid = q.nets[0].valid();
+    let h = 1e-2f32;
+    for (r_, c) in [(0, 0), (1, 3), (3, 2)] {
+        let up = values(loss(&nudge(&valid, r_, c, h), &base))[0];
+        let down = values(loss(&nudge(&valid, r_, c, -h), &base))[0];
+        let fd = (up - down) / (2.0 * h);
+        let analytic = g[r_ * 5 + c];
+        assert!(
+            (fd - analytic).abs() < 2e-3 + 1e-2 * analytic.abs(),
+            "({r_}, {c}): finite difference {fd} vs autodiff {analytic}"
+        );
+    }
+}
+
+#[test]
+fn actor_loss_gradient_matches_finite_differences() {
+    let dev = train_device();
+    let base = base_device();
+    let actor = TanhGaussianActor::new(2, 2, &[6], &mut rng(), &dev);
+    let obs = vec![0.4f32, -1.0, 0.8, 0.1];
+    let noise = vec![0.3f32, -1.2, 0.7, 0.05];
+    let alpha = 0.2f32;
+    // A fixed quadratic "critic" of the action stands in for Q.
+    let loss = |a: &TanhGaussianActor, device: &burn::tensor::Device| {
+        let (act, logp) = a.sample(tensor2(obs.clone(), 2, 2, device), tensor2(noise.clone(), 2, 2, device));
+        (logp * alpha - (act - 0.3).powi_scalar(2).sum_dim(1) * -1.0).mean()
+    };
+    let l = loss(&actor, &dev);
+    let grads = GradientsParams::from_grads(l.backward(), &actor);
+    let g = values(grads.get::<2>(actor.net.layers[0].weight.id).expect("gradient"));
+    let valid = actor.valid();
+    let h = 1e-2f32;
+    for (r_, c) in [(0, 0), (1, 4), (0, 5)] {
+        let shift = |d: f32| TanhGaussianActor { net: nudge(&valid.net, r_, c, d), action_dim: 2 };
+        let fd = (values(loss(&shift(h), &base))[0] - values(loss(&shift(-h), &base))[0]) / (2.0 * h);
+        let analytic = g[r_ * 6 + c];
+        assert!(
+            (fd - analytic).abs() < 2e-3 + 1e-2 * analytic.abs(),
+            "({r_}, {c}): finite difference {fd} vs autodiff {analytic}"
+        );
+    }
+}
+
+#[test]
+fn tanh_gaussian_log_prob_integrates_to_one_and_matches_the_density() {
+    let base = base_device();
+    let (mu, log_std) = (0.4f32, -0.3f32);
+    let mut actor = TanhGaussianActor::new(1, 1, &[4], &mut rng(), &base);
+    // Zero the output layer's weights so the head outputs (μ, log σ) from its bias alone.
+    let last = actor.net.layers.len() - 1;
+    let l = &mut actor.net.layers[last];
+    l.weight = l.weight.clone().map(|w| w * 0.0);
+    l.bias = l.bias.clone().map(|b| {
+        let d = b.device();
+        b * 0.0 + Tensor::from_data(burn::tensor::TensorData::new(vec![mu, log_std], [2]), &d)
+    });
+    let sigma = log_std.exp();
+    let n = 4000;
+    let (mut integral, mut worst) = (0.0f64, 0.0f64);
+    let grid: Vec<f32> = (0..n).map(|i| -1.0 + (i as f32 + 0.5) * 2.0 / n as f32).collect();
+    // For each a, the noise that produces it: ε = (atanh(a) − μ)/σ.
+    let eps: Vec<f32> = grid.iter().map(|&a| ((a as f64).atanh() as f32 - mu) / sigma).collect();
+    let (acts, logp) = actor.sample(tensor2(vec![0.0; n], n, 1, &base), tensor2(eps, n, 1, &base));
+    let (acts, logp) = (values(acts), values(logp));
+    for i in 0..n {
+        let a = grid[i] as f64;
+        let u = a.atanh();
+        let exact = -0.5 * ((u - mu as f64) / sigma as f64).powi(2)
+            - (sigma as f64).ln()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln()
+            - (1.0 - a * a).ln();
+        assert!((acts[i] as f64 - a).abs() < 1e-4);
+        if a.abs() < 0.999 {
+            worst = worst.max((logp[i] as f64 - exact).abs());
+        }
+        integral += (logp[i] as f64).exp() * 2.0 / n as f64;
+    }
+    assert!(worst < 1e-3, "log-density error {worst}");
+    assert!((integral - 1.0).abs() < 5e-3, "density integrates to {integral}");
+}
+
+#[test]
+fn polyak_update_arithmetic() {
+    let base = base_device();
+    let target = Mlp::new(&[2, 3, 1], &mut ChaCha8Rng::seed_from_u64(1), &base);
+    let online = Mlp::new(&[2, 3, 1], &mut ChaCha8Rng::seed_from_u64(2), &base);
+    let (t0, o0) = (values(target.layers[0].weight.val()), values(online.layers[0].weight.val()));
+    let blended = target.soft_update(&online, 0.1);
+    let b0 = values(blended.layers[0].weight.val());
+    for i in 0..t0.len() {
+        assert!((b0[i] - (0.9 * t0[i] + 0.1 * o0[i])).abs() < 1e-6);
+    }
+    let tb = values(blended.layers[1].bias.val());
+    assert_eq!(tb.len(), 1);
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_outputs() {
+    let base = base_device();
+    let actor = TanhGaussianActor::new(4, 2, &[8, 8], &mut rng(), &base);
+    let dir = std::env::temp_dir().join(format!("offsafe-ckpt-{}", std::process::id()));
+    let header = offsafe::nn::checkpoint::PolicyHeader {
+        format: offsafe::nn::checkpoint::FORMAT.into(),
+        algo: "sac".into(),
+        env: "PointToTarget".into(),
+        options: Default::default(),
+        observation_dim: 4,
+        action_dim: 2,
+        hidden: vec![8, 8],
+        normalizer: Normalizer::new(4),
+        steps: 1,
+        seed: 0,
+        eval_return: None,
+        eval_cost: None,
+    };
+    offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
+    let (h2, loaded) = offsafe::nn::checkpoint::load(&dir).unwrap();
+    assert_eq!(h2, header);
+    let x = vec![0.1f32, -0.2, 0.3, 0.9, 1.0, 0.0, -1.0, 0.5];
+    let a = values(actor.mean_action(tensor2(x.clone(), 2, 4, &base)));
+    let b = values(loaded.mean_action(tensor2(x, 2, 4, &base)));
+    assert_eq!(a, b);
+    // A damaged weights file is refused.
+    let w = dir.join("actor.safetensors");
+    let mut bytes = std::fs::read(&w).unwrap();
+    let k = bytes.len() - 3;
+    bytes[k] ^= 1;
+    std::fs::write(&w, bytes).unwrap();
+    assert!(offsafe::nn::checkpoint::load(&dir).is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn lagrange_multiplier_rises_above_the_limit_and_falls_below() {
+    for pid in [None, Some([0.05, 0.005, 0.1])] {
+        let mut l = Lagrange::new(0.0, 0.01, pid);
+        let mut prev = l.lambda;
+        for _ in 0..20 {
+            let now = l.update(50.0, 20.0);
+            assert!(now >= prev, "{pid:?}: λ must not fall while cost 50 > limit 20");
+            prev = now;
+        }
+        assert!(prev > 0.1, "{pid:?}: λ = {prev}");
+        for _ in 0..400 {
+            let now = l.update(0.0, 20.0);
+            assert!(now <= prev + 1e-12, "{pid:?}: λ must not rise while cost 0 < limit 20");
+            prev = now;
+        }
+        assert!((0.0..1e-9).contains(&prev), "{pid:?}: λ falls to 0, got {prev}");
+    }
+}
+
+#[test]
+fn normalizer_tracks_mean_and_variance() {
+    let mut n = Normalizer::new(1);
+    for v in [1.0f32, 2.0, 3.0, 4.0] {
+        n.update(&[v]);
+    }
+    assert!((n.mean[0] - 2.5).abs() < 1e-3 && (n.var[0] - 1.25).abs() < 1e-3, "{n:?}");
+    let mut out = Vec::new();
+    n.apply(&[2.5], &mut out);
+    assert!(out[0].abs() < 1e-3);
+}
+
+#[test]
+fn sac_improves_on_a_tiny_task() {
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let cfg = SacConfig {
+        hidden: vec![32, 32],
+        batch_size: 64,
+        learning_starts: 500,
+        eval_every: 500,
+        eval_episodes: 5,
+        ..SacConfig::default()
+    };
+    let report = sac::train(&make, cfg, 3000, 0, None, false, "PointToTarget").unwrap();
+    let first = report.curve.first().unwrap().eval_return;
+    let last = report.curve.last().unwrap().eval_return;
+    // Standing still scores about −25 per episode from a uniform start; reaching x = 0.5
+    // within a few steps scores better than −5.
+    assert!(
+        last > first + 5.0 && last > -6.0,
+        "eval return {first} → {last}: {:?}",
+        report.curve.iter().map(|r| r.eval_return).collect::<Vec<_>>()
+    );
+}
