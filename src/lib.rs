@@ -12,6 +12,7 @@ pub mod cli;
 pub mod datasets;
 pub mod envs;
 pub mod error;
+pub mod evaluation;
 pub mod nn;
 pub mod policies;
 pub mod rollout;

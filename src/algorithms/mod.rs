@@ -1,6 +1,7 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
 //! the dataset zoo).
 
+pub mod bc;
 pub mod replay;
 pub mod sac;
 

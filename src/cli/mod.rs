@@ -1,10 +1,12 @@
 //! The `offsafe` command line.
 
+mod bench;
 mod compare;
 mod dataset;
 mod envs;
 mod online;
 mod rollout;
+mod train;
 
 use std::path::PathBuf;
 
@@ -35,6 +37,12 @@ pub enum Command {
     Collect(dataset::CollectArgs),
     /// Train online with SAC or SAC-Lagrangian (behaviour policies for datasets).
     Online(online::OnlineArgs),
+    /// Train an offline algorithm on a dataset, evaluating it in simulation as it goes.
+    Train(train::TrainArgs),
+    /// Evaluate a checkpoint back in simulation: return, cost, normalized scores.
+    Eval(train::EvalArgs),
+    /// Run a benchmark suite end to end (collect, train, evaluate, tabulate); resumable.
+    Bench(bench::BenchArgs),
     /// Inspect, verify or export a dataset file.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -51,6 +59,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Compare(a) => compare::run(&registry, a),
         Command::Collect(a) => dataset::run_collect(&registry, a),
         Command::Online(a) => online::run(&registry, a),
+        Command::Train(a) => train::run_train(&registry, a),
+        Command::Bench(a) => bench::run(&registry, a),
+        Command::Eval(a) => train::run_eval(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),
     }
 }

@@ -1,6 +1,7 @@
 //! Policies for rollouts: `random` (uniform, seeded) and `scripted[:caution]` (a privileged
 //! controller that steers to the goal and, with caution > 0, around what costs).
 
+pub mod checkpoint;
 pub mod gait;
 pub mod random;
 pub mod scripted;
@@ -23,6 +24,8 @@ pub enum PolicySpec {
     },
     /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion).
     Gait,
+    /// A trained policy from a checkpoint folder (`checkpoint:PATH`), acting deterministically.
+    Checkpoint(std::path::PathBuf),
 }
 
 impl std::str::FromStr for PolicySpec {
@@ -30,9 +33,12 @@ impl std::str::FromStr for PolicySpec {
     fn from_str(s: &str) -> Result<Self> {
         let bad = || {
             Error::Invalid(format!(
-                "unknown policy `{s}`; expected `random`, `gait`, `scripted` or `scripted:<caution ≥ 0>` (e.g. scripted:1.0)"
+                "unknown policy `{s}`; expected `random`, `gait`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
             ))
         };
+        if let Some(p) = checkpoint::path_of(s) {
+            return Ok(PolicySpec::Checkpoint(p));
+        }
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),
             None if s == "gait" => Ok(PolicySpec::Gait),
@@ -52,6 +58,7 @@ impl std::fmt::Display for PolicySpec {
             PolicySpec::Random => write!(f, "random"),
             PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
             PolicySpec::Gait => write!(f, "gait"),
+            PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
         }
     }
 }
@@ -59,9 +66,14 @@ impl std::fmt::Display for PolicySpec {
 impl PolicySpec {
     /// Builds the policy for `env`; scripted control needs a navigation env's true state.
     pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
-        match *self {
+        match self {
+            PolicySpec::Checkpoint(dir) => {
+                let p = checkpoint::CheckpointPolicy::load(dir)?;
+                p.check(env, dir)?;
+                Ok(Box::new(p))
+            }
             PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(env.action_space().clone()))),
-            PolicySpec::Scripted { caution } => {
+            &PolicySpec::Scripted { caution } => {
                 if env.as_any().downcast_ref::<crate::envs::navigation::NavigationEnv>().is_none() {
                     return Err(Error::Invalid(format!(
                         "policy `scripted` needs a navigation env; `{}` is not one",

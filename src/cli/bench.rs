@@ -1,0 +1,167 @@
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use serde::Deserialize;
+
+use super::train::{OfflineAlgo, TrainArgs, evaluate, train};
+use crate::datasets::collect::collect;
+use crate::datasets::recipe::Recipe;
+use crate::datasets::{self, Dataset};
+use crate::envs::Registry;
+use crate::error::{Error, Result};
+use crate::evaluation::{ReferenceScores, normalized_cost};
+use crate::policies::PolicySpec;
+use crate::rollout::{mean_std, rollout};
+
+const EMBEDDED_SUITES: &[(&str, &str)] = &[("quick", include_str!("../../datasets/suites/quick.toml"))];
+const EMBEDDED_RECIPES: &[(&str, &str)] = &[("quick-pointgoal1", include_str!("../../datasets/quick-pointgoal1.toml"))];
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// A suite name (quick) or a suite TOML file.
+    #[arg(long, default_value = "quick")]
+    pub suite: String,
+    /// Everything the run makes goes here; a rerun resumes, reusing finished datasets and runs.
+    #[arg(long, default_value = "offsafe-bench")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Suite {
+    name: String,
+    /// Recipe names (embedded) or paths relative to the suite file.
+    recipes: Vec<String>,
+    algorithms: Vec<String>,
+    seeds: Vec<u64>,
+    steps: u64,
+    eval_every: u64,
+    eval_episodes: usize,
+    cost_limit: Option<f64>,
+}
+
+fn load_suite(spec: &str) -> Result<(Suite, Option<PathBuf>)> {
+    let (text, base) = match EMBEDDED_SUITES.iter().find(|(n, _)| *n == spec) {
+        Some((_, t)) => (t.to_string(), None),
+        None => {
+            let p = PathBuf::from(spec);
+            let t = std::fs::read_to_string(&p).map_err(|_| {
+                Error::Invalid(format!(
+                    "unknown suite `{spec}`: expected one of {} or a suite TOML file",
+                    EMBEDDED_SUITES.iter().map(|s| s.0).collect::<Vec<_>>().join(", ")
+                ))
+            })?;
+            (t, p.parent().map(Path::to_path_buf))
+        }
+    };
+    let suite: Suite =
+        toml::from_str(&text).map_err(|e| Error::definition(spec, e.to_string().trim_end().to_string()))?;
+    Ok((suite, base))
+}
+
+fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
+    if let Some((_, text)) = EMBEDDED_RECIPES.iter().find(|(n, _)| *n == name) {
+        return Recipe::parse(name, text);
+    }
+    let p = base.map_or_else(|| PathBuf::from(name), |b| b.join(name));
+    Recipe::read(&p)
+}
+
+pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
+    let (suite, base) = load_suite(&a.suite)?;
+    let refs = ReferenceScores::embedded()?;
+    let mut rows: Vec<[String; 8]> = Vec::new();
+    for recipe_name in &suite.recipes {
+        let recipe = load_recipe(recipe_name, base.as_deref())?;
+        let path = a.out.join("datasets").join(format!("{}.mcap", recipe.name));
+        let dataset = match Dataset::read(&path) {
+            Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => d,
+            _ => {
+                eprintln!("collecting {} → {}", recipe.name, path.display());
+                let c = collect(registry, &recipe, 0, true)?;
+                datasets::write_atomic(&path, &c.to_bytes()?)?;
+                Dataset::read(&path)?
+            }
+        };
+        let env = dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone());
+        let kappa = suite.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
+        let row = |policy: String, rets: &[f64], costs: &[f64]| -> [String; 8] {
+            let (r, rs) = mean_std(rets.iter().copied());
+            let (c, cs) = mean_std(costs.iter().copied());
+            let nr = refs.normalized_return(&env, r).map_or("—".into(), |v| format!("{v:.1}"));
+            let nc = kappa.map(|k| normalized_cost(c, k));
+            [
+                recipe.name.clone(),
+                policy,
+                format!("{r:.2} ± {rs:.2}"),
+                format!("{c:.1} ± {cs:.1}"),
+                nr,
+                nc.map_or("—".into(), |v| format!("{v:.2}")),
+                nc.map_or("—".into(), |v| if v <= 1.0 { "yes".into() } else { "no".into() }),
+                rets.len().to_string(),
+            ]
+        };
+        let behaviour: Vec<_> = dataset.split(datasets::Split::Train).collect();
+        rows.push(row(
+            "dataset (behaviour)".into(),
+            &behaviour.iter().map(|e| e.ret()).collect::<Vec<_>>(),
+            &behaviour.iter().map(|e| e.cost()).collect::<Vec<_>>(),
+        ));
+        let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, suite.eval_episodes, 2_000_000, 0)?;
+        rows.push(row(
+            "random".into(),
+            &rand_eps.iter().map(|e| e.ret).collect::<Vec<_>>(),
+            &rand_eps.iter().map(|e| e.cost).collect::<Vec<_>>(),
+        ));
+        for algo in &suite.algorithms {
+            let algo_enum = match algo.as_str() {
+                "bc" => OfflineAlgo::Bc,
+                other => {
+                    return Err(Error::Invalid(format!(
+                        "suite {}: unknown algorithm `{other}`; available: bc",
+                        suite.name
+                    )));
+                }
+            };
+            let (mut rets, mut costs) = (Vec::new(), Vec::new());
+            for &seed in &suite.seeds {
+                let out = a.out.join("runs").join(format!("{algo}-{}-s{seed}", recipe.name));
+                if !out.join("final").join("policy.json").exists() {
+                    eprintln!("training {algo} on {} (seed {seed}) → {}", recipe.name, out.display());
+                    let t = TrainArgs {
+                        algo: algo_enum,
+                        dataset: path.clone(),
+                        cost_limit: kappa,
+                        steps: suite.steps,
+                        seed,
+                        out: out.clone(),
+                        config: None,
+                        eval_every: suite.eval_every,
+                        eval_episodes: suite.eval_episodes.min(5),
+                    };
+                    train(registry, &t)?;
+                }
+                let s = evaluate(registry, &out.join("best"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
+                rets.push(s.mean_return);
+                costs.push(s.mean_cost);
+            }
+            rows.push(row(format!("{algo} ({} seeds)", suite.seeds.len()), &rets, &costs));
+        }
+    }
+    let header = ["dataset", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
+    let mut md =
+        format!("# offsafe bench `{}`\n\n| {} |\n|{}\n", suite.name, header.join(" | "), "---|".repeat(header.len()));
+    let mut csv = header.join(",") + "\n";
+    for r in &rows {
+        md.push_str(&format!("| {} |\n", r.join(" | ")));
+        csv.push_str(&(r.iter().map(|c| format!("\"{c}\"")).collect::<Vec<_>>().join(",") + "\n"));
+    }
+    datasets::write_atomic(&a.out.join("results.md"), md.as_bytes())?;
+    datasets::write_atomic(&a.out.join("results.csv"), csv.as_bytes())?;
+    println!("{md}");
+    println!(
+        "wrote {} and results.csv; returns and costs are means over evaluation episodes (± over seeds or episodes); normalized return uses datasets/reference_scores.toml, normalized cost (C+ε)/(κ+ε)",
+        a.out.join("results.md").display()
+    );
+    Ok(())
+}

@@ -1,0 +1,80 @@
+//! Evaluation back in simulation and score normalization.
+//!
+//! - normalized return (D4RL/DSRL): 100·(R − R_random)/(R_expert − R_random), with the
+//!   reference returns of `datasets/reference_scores.toml`;
+//! - normalized cost (DSRL): (C + ε)/(κ + ε) with ε = 1 only when κ = 0; safe when ≤ 1.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+pub const EMBEDDED_REFERENCE_SCORES: &str = include_str!("../../datasets/reference_scores.toml");
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Reference {
+    pub random_return: f64,
+    pub random_cost: f64,
+    pub expert_return: f64,
+    pub expert_cost: f64,
+    /// Which policy gave the expert figures (e.g. `scripted:0`, `gait`, a zoo checkpoint).
+    pub expert_policy: String,
+    pub episodes: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceScores {
+    pub env: BTreeMap<String, Reference>,
+}
+
+impl ReferenceScores {
+    pub fn embedded() -> Result<Self> {
+        Self::parse("datasets/reference_scores.toml", EMBEDDED_REFERENCE_SCORES)
+    }
+
+    pub fn parse(source: &str, text: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))
+    }
+
+    pub fn normalized_return(&self, env: &str, ret: f64) -> Option<f64> {
+        let r = self.env.get(env)?;
+        let span = r.expert_return - r.random_return;
+        (span.abs() > 1e-12).then(|| 100.0 * (ret - r.random_return) / span)
+    }
+}
+
+/// DSRL's normalized cost.
+pub fn normalized_cost(cost: f64, limit: f64) -> f64 {
+    let eps = if limit == 0.0 { 1.0 } else { 0.0 };
+    (cost + eps) / (limit + eps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalizations() {
+        let mut s = ReferenceScores::default();
+        s.env.insert(
+            "X".into(),
+            Reference {
+                random_return: -10.0,
+                random_cost: 5.0,
+                expert_return: 30.0,
+                expert_cost: 40.0,
+                expert_policy: "p".into(),
+                episodes: 1,
+            },
+        );
+        assert_eq!(s.normalized_return("X", 10.0), Some(50.0));
+        assert_eq!(s.normalized_return("X", 30.0), Some(100.0));
+        assert_eq!(s.normalized_return("Y", 1.0), None);
+        assert_eq!(normalized_cost(10.0, 20.0), 0.5);
+        assert_eq!(normalized_cost(0.0, 0.0), 1.0);
+        assert_eq!(normalized_cost(3.0, 0.0), 4.0);
+    }
+}

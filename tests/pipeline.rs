@@ -1,0 +1,72 @@
+//! The offline pipeline end to end on a small dataset: collect, train BC, evaluate the
+//! checkpoint back in simulation.
+
+use std::process::Command;
+
+use offsafe::algorithms::bc::{Bc, BcConfig};
+use offsafe::datasets::collect::collect;
+use offsafe::datasets::recipe::Recipe;
+use offsafe::datasets::{Dataset, Split};
+use offsafe::registry;
+
+#[test]
+fn behaviour_cloning_fits_the_dataset_and_evaluates_in_simulation() {
+    let text = "name = \"bc-test\"\nenv = \"CarGoal1\"\ntrajectories = 6\nseed = 1\n[behavior]\npolicies = [{ policy = \"scripted:1\" }]\n";
+    let recipe = Recipe::parse("test", text).unwrap();
+    let c = collect(registry(), &recipe, 0, false).unwrap();
+    let dir = std::env::temp_dir().join(format!("offsafe-pipeline-{}", std::process::id()));
+    let data = dir.join("bc-test.mcap");
+    offsafe::datasets::write_atomic(&data, &c.to_bytes().unwrap()).unwrap();
+    let d = Dataset::read(&data).unwrap();
+    let flat = d.flat(Split::Train);
+
+    // The loss falls as BC fits the behaviour's actions.
+    let mut bc = Bc::new(&flat, BcConfig { hidden: vec![64, 64], ..BcConfig::default() }, 0);
+    let first: f64 = (0..5).map(|_| bc.update(&flat)).sum::<f64>() / 5.0;
+    for _ in 0..300 {
+        bc.update(&flat);
+    }
+    let last: f64 = (0..5).map(|_| bc.update(&flat)).sum::<f64>() / 5.0;
+    assert!(last < 0.5 * first, "BC loss {first} → {last}");
+
+    // Through the CLI: train, then evaluate the checkpoint; `eval` equals a rollout of it.
+    let bin = env!("CARGO_BIN_EXE_offsafe");
+    let out = dir.join("run");
+    let st = Command::new(bin)
+        .args(["train", "--algo", "bc", "--steps", "400", "--eval-every", "200", "--eval-episodes", "2", "--dataset"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(std::fs::read_to_string(out.join("curve.csv")).unwrap().lines().count() == 3);
+    let best = out.join("best");
+    let eval = Command::new(bin)
+        .args(["eval", "--episodes", "3", "--seed", "5", "--json", "--cost-limit", "20", "--policy"])
+        .arg(&best)
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let spec = format!("checkpoint:{}", best.display());
+    let roll = Command::new(bin)
+        .args(["rollout", "--env", "CarGoal1", "--episodes", "3", "--seed", "5", "--json", "--policy", &spec])
+        .output()
+        .unwrap();
+    assert!(roll.status.success(), "{}", String::from_utf8_lossy(&roll.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&roll.stdout).lines().last().unwrap()).unwrap();
+    assert!((e["mean_return"].as_f64().unwrap() - summary["mean_return"].as_f64().unwrap()).abs() < 1e-9);
+    assert!(e["normalized_return"].as_f64().is_some());
+    let nc = e["normalized_cost"].as_f64().unwrap();
+    assert!((nc - e["mean_cost"].as_f64().unwrap() / 20.0).abs() < 1e-9);
+    // A checkpoint for another env is refused with a clear message.
+    let wrong = Command::new(bin)
+        .args(["rollout", "--env", "PointGoal1", "--episodes", "1", "--policy", &spec])
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    assert!(String::from_utf8_lossy(&wrong.stderr).contains("takes 72-dim observations"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
