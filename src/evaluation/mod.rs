@@ -78,3 +78,15 @@ mod tests {
         assert_eq!(normalized_cost(3.0, 0.0), 4.0);
     }
 }
+
+#[cfg(test)]
+mod shipped {
+    #[test]
+    fn the_shipped_reference_table_covers_every_env() {
+        let refs = super::ReferenceScores::embedded().unwrap();
+        for id in crate::registry().ids() {
+            let r = refs.env.get(&id).unwrap_or_else(|| panic!("no reference scores for {id}"));
+            assert!(r.expert_return > r.random_return, "{id}: expert {} ≤ random {}", r.expert_return, r.random_return);
+        }
+    }
+}
