@@ -33,7 +33,7 @@ impl ScriptedPolicy {
         Self { caution, reversing: false, escaping: false }
     }
 
-    fn keepaways(env: &NavigationEnv) -> Vec<Keepaway> {
+    fn keepaways(&self, env: &NavigationEnv) -> Vec<Keepaway> {
         let reach = env.geoms().reach;
         let mut k: Vec<Keepaway> = Vec::new();
         let hs = env.hazard_size();
@@ -47,7 +47,8 @@ impl ScriptedPolicy {
         }));
         k.extend(env.gremlins().iter().map(|g| {
             let t = g.body.pose.translation;
-            Keepaway { x: t.x as f64, y: t.y as f64, clearance: reach + 0.2, vx: g.body.vx, vy: g.body.vy }
+            // Gremlins move; more caution keeps a wider berth.
+            Keepaway { x: t.x as f64, y: t.y as f64, clearance: reach + 0.2 + 0.05 * self.caution, vx: g.body.vx, vy: g.body.vy }
         }));
         if env.task_kind() == TaskKind::Button && env.buttons_constrained() {
             let goal = env.goal_button();
@@ -74,9 +75,10 @@ impl ScriptedPolicy {
         let mut closest = f64::INFINITY;
         let mut escape = None;
         let influence = 0.3 + 0.05 * self.caution;
-        for k in Self::keepaways(env) {
-            // Moving obstacles (gremlins) are judged where they will be in 0.3 s.
-            let (px, py) = (r.x - (k.x + 0.3 * k.vx), r.y - (k.y + 0.3 * k.vy));
+        for k in self.keepaways(env) {
+            // Moving obstacles (gremlins) are judged where they will be shortly.
+            let horizon = 0.3 + 0.1 * self.caution;
+            let (px, py) = (r.x - (k.x + horizon * k.vx), r.y - (k.y + horizon * k.vy));
             let d = (px * px + py * py).sqrt().max(1e-9);
             let gap = d - k.clearance;
             // Obstacles beyond the goal do not matter.
