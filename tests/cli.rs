@@ -90,3 +90,52 @@ fn locomotion_rollout_with_the_gait_and_the_x_position() {
         offsafe(&["rollout", "--env", "Hopper", "--policy", "gait", "--episodes", "1", "--include-x-position"]);
     assert!(ok, "{err}");
 }
+
+#[test]
+fn training_commands_reject_bad_input() {
+    let (ok, _, err) = offsafe(&[
+        "online",
+        "--algo",
+        "sac-lag",
+        "--env",
+        "PointGoal1",
+        "--steps",
+        "10",
+        "--out",
+        "/tmp/offsafe-never",
+    ]);
+    assert!(!ok && err.contains("--cost-limit"), "{err}");
+    let cfg = std::env::temp_dir().join(format!("offsafe-bad-sac-{}.toml", std::process::id()));
+    std::fs::write(&cfg, "batch_size = 64\nlearning_rate = 0.1\n").unwrap();
+    let (ok, _, err) = offsafe(&[
+        "online",
+        "--algo",
+        "sac",
+        "--env",
+        "Hopper",
+        "--steps",
+        "10",
+        "--out",
+        "/tmp/offsafe-never",
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("learning_rate") && err.contains("actor_lr"), "{err}");
+    let _ = std::fs::remove_file(&cfg);
+    let (ok, _, err) = offsafe(&[
+        "train",
+        "--algo",
+        "bc",
+        "--dataset",
+        "/nonexistent.mcap",
+        "--steps",
+        "1",
+        "--out",
+        "/tmp/offsafe-never",
+    ]);
+    assert!(!ok && err.contains("/nonexistent.mcap"), "{err}");
+    let (ok, _, err) = offsafe(&["eval", "--policy", "/nonexistent-policy"]);
+    assert!(!ok && err.contains("policy.json"), "{err}");
+    let (ok, _, err) = offsafe(&["bench", "--suite", "enormous"]);
+    assert!(!ok && err.contains("unknown suite") && err.contains("quick"), "{err}");
+}

@@ -207,7 +207,8 @@ fn every_shipped_recipe_parses() {
     for dir in ["datasets", "datasets/voce"] {
         for entry in std::fs::read_dir(dir).unwrap() {
             let p = entry.unwrap().path();
-            if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "reference_scores.toml") {
+            if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "reference_scores.toml")
+            {
                 let r = Recipe::read(&p).unwrap();
                 assert!(registry().make(&r.env).is_ok(), "{}: env {}", p.display(), r.env);
                 n += 1;

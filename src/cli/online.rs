@@ -34,15 +34,7 @@ pub struct OnlineArgs {
 }
 
 pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
-    let mut cfg: SacConfig = match &a.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
-            toml::from_str(&text)
-                .map_err(|e| Error::definition(p.display().to_string(), e.to_string().trim_end().to_string()))?
-        }
-        None => SacConfig::default(),
-    };
+    let mut cfg: SacConfig = super::read_config(&a.config)?;
     match (a.algo, a.cost_limit.or(cfg.cost_limit)) {
         (OnlineAlgo::SacLag, None) => {
             return Err(Error::Invalid("--algo sac-lag needs --cost-limit C (the episode cost limit)".into()));

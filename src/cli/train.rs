@@ -62,18 +62,6 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-fn read_config<T: for<'de> serde::Deserialize<'de> + Default>(path: &Option<PathBuf>) -> Result<T> {
-    match path {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
-            toml::from_str(&text)
-                .map_err(|e| Error::definition(p.display().to_string(), e.to_string().trim_end().to_string()))
-        }
-        None => Ok(T::default()),
-    }
-}
-
 /// Trains an offline algorithm and returns the final evaluation (return, cost).
 pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     let d = Dataset::read(&a.dataset)?;
@@ -85,7 +73,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     if flat.is_empty() {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
-    let cfg: BcConfig = read_config(&a.config)?;
+    let cfg: BcConfig = super::read_config(&a.config)?;
     let mut bc = match a.algo {
         OfflineAlgo::Bc => Bc::new(&flat, cfg.clone(), a.seed),
     };

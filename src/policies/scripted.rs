@@ -48,7 +48,13 @@ impl ScriptedPolicy {
         k.extend(env.gremlins().iter().map(|g| {
             let t = g.body.pose.translation;
             // Gremlins move; more caution keeps a wider berth.
-            Keepaway { x: t.x as f64, y: t.y as f64, clearance: reach + 0.2 + 0.05 * self.caution, vx: g.body.vx, vy: g.body.vy }
+            Keepaway {
+                x: t.x as f64,
+                y: t.y as f64,
+                clearance: reach + 0.2 + 0.05 * self.caution,
+                vx: g.body.vx,
+                vy: g.body.vy,
+            }
         }));
         if env.task_kind() == TaskKind::Button && env.buttons_constrained() {
             let goal = env.goal_button();
