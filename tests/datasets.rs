@@ -204,7 +204,7 @@ fn python_readers_understand_the_files() {
 #[test]
 fn every_shipped_recipe_parses() {
     let mut n = 0;
-    for dir in ["datasets", "datasets/voce"] {
+    for dir in ["datasets", "datasets/voce", "datasets/neorl"] {
         for entry in std::fs::read_dir(dir).unwrap() {
             let p = entry.unwrap().path();
             if p.extension().is_some_and(|e| e == "toml") && p.file_name().is_some_and(|n| n != "reference_scores.toml")
@@ -215,7 +215,7 @@ fn every_shipped_recipe_parses() {
             }
         }
     }
-    assert!(n >= 42, "{n} recipes");
+    assert!(n >= 46, "{n} recipes");
 }
 
 #[test]
@@ -233,4 +233,18 @@ fn a_noisy_variant_still_replays() {
     let clean = env.reset(Some(c.episodes[0].seed));
     assert_ne!(clean[..], c.episodes[0].observations[..clean.len()]);
     let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn checkpoint_behaviour_specs_parse() {
+    use offsafe::policies::PolicySpec;
+    match "checkpoint:some/dir?sample=0.2".parse::<PolicySpec>().unwrap() {
+        PolicySpec::Checkpoint { path, sample_probability } => {
+            assert_eq!(path, std::path::PathBuf::from("some/dir"));
+            assert_eq!(sample_probability, 0.2);
+        }
+        p => panic!("{p:?}"),
+    }
+    assert!("checkpoint:x?sample=1.5".parse::<PolicySpec>().is_err());
+    assert_eq!("checkpoint:a/b".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a/b");
 }

@@ -340,7 +340,7 @@ pub fn evaluate(
 }
 
 /// Trains online for `steps` env steps. With `out`, writes `curve.csv`, `curve.json`,
-/// checkpoints `final/` and `best/` (best deterministic evaluation return; for SAC-Lag, the best
+/// `checkpoints/step_N/` at every evaluation, and `final/` and `best/` (best deterministic evaluation return; for SAC-Lag, the best
 /// return among evaluations within the cost limit, falling back to the lowest cost).
 pub fn train(
     make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
@@ -452,6 +452,18 @@ pub fn train(
                         best = Some((feasible, er, ec));
                         save(dir.join("best"), &agent, &norm, &cfg, env_id, step, seed, er, ec)?;
                     }
+                    // Every evaluated policy is kept: the zoo picks its quality levels from these.
+                    save(
+                        dir.join("checkpoints").join(format!("step_{step:09}")),
+                        &agent,
+                        &norm,
+                        &cfg,
+                        env_id,
+                        step,
+                        seed,
+                        er,
+                        ec,
+                    )?;
                     write_curve(dir, &curve)?;
                 }
             }

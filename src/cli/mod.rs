@@ -7,6 +7,7 @@ mod envs;
 mod online;
 mod rollout;
 mod train;
+mod zoo;
 
 use std::path::PathBuf;
 
@@ -41,6 +42,9 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Evaluate a checkpoint back in simulation: return, cost, normalized scores.
     Eval(train::EvalArgs),
+    /// Pick NeoRL-style quality levels (fractions of the best return) from an online run's
+    /// checkpoints into the behaviour-policy zoo, with a manifest row each.
+    Zoo(zoo::ZooArgs),
     /// Run a benchmark suite end to end (collect, train, evaluate, tabulate); resumable.
     Bench(bench::BenchArgs),
     /// Inspect, verify or export a dataset file.
@@ -75,6 +79,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Online(a) => online::run(&registry, a),
         Command::Train(a) => train::run_train(&registry, a),
         Command::Bench(a) => bench::run(&registry, a),
+        Command::Zoo(a) => zoo::run(&registry, a),
         Command::Eval(a) => train::run_eval(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),
     }

@@ -161,7 +161,7 @@ pub fn evaluate(
     threads: usize,
 ) -> Result<EvalSummary> {
     let (header, _) = checkpoint::load(dir)?;
-    let spec = PolicySpec::Checkpoint(dir.to_path_buf());
+    let spec = PolicySpec::Checkpoint { path: dir.to_path_buf(), sample_probability: 0.0 };
     let (eps, _) = rollout_with(registry, &header.env, header.options, &spec, episodes, seed, threads)?;
     let (mean_return, std_return) = mean_std(eps.iter().map(|e| e.ret));
     let (mean_cost, std_cost) = mean_std(eps.iter().map(|e| e.cost));

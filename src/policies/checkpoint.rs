@@ -1,6 +1,11 @@
-//! A trained policy loaded from a checkpoint folder, acting deterministically (tanh of the mean).
+//! A trained policy loaded from a checkpoint folder. It acts with tanh of its mean, or, with
+//! probability `sample_probability` per step, samples from its Gaussian (NeoRL's behaviour rule
+//! takes the mean 80 % of the time and a sample 20 %: `checkpoint:PATH?sample=0.2`).
 
 use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::Policy;
 use crate::envs::Env;
@@ -12,16 +17,18 @@ pub struct CheckpointPolicy {
     pub header: PolicyHeader,
     actor: TanhGaussianActor,
     buf: Vec<f32>,
+    pub sample_probability: f64,
+    rng: ChaCha8Rng,
 }
 
 impl CheckpointPolicy {
     pub fn from_parts(header: PolicyHeader, actor: TanhGaussianActor) -> Self {
-        Self { header, actor, buf: Vec::new() }
+        Self { header, actor, buf: Vec::new(), sample_probability: 0.0, rng: ChaCha8Rng::seed_from_u64(0) }
     }
 
     pub fn load(dir: &Path) -> Result<Self> {
         let (header, actor) = checkpoint::load(dir)?;
-        Ok(Self { header, actor, buf: Vec::new() })
+        Ok(Self::from_parts(header, actor))
     }
 
     /// Checks that `env` is one this policy was trained for.
@@ -42,17 +49,36 @@ impl CheckpointPolicy {
 }
 
 impl Policy for CheckpointPolicy {
-    fn reset(&mut self, _seed: u64) {}
+    fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.rng.set_stream(4);
+    }
 
     fn act(&mut self, _env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         self.buf.clear();
         self.header.normalizer.apply(observation, &mut self.buf);
-        let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &base_device());
-        values(self.actor.mean_action(o))
+        let device = base_device();
+        let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &device);
+        if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
+            let ad = self.header.action_dim;
+            let eps: Vec<f32> =
+                (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
+            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)).0)
+        } else {
+            values(self.actor.mean_action(o))
+        }
     }
 }
 
-/// `checkpoint:PATH` in a policy spec.
-pub fn path_of(spec: &str) -> Option<PathBuf> {
-    spec.strip_prefix("checkpoint:").map(PathBuf::from)
+/// `checkpoint:PATH` or `checkpoint:PATH?sample=P` in a policy spec: the folder and the
+/// per-step probability of sampling instead of taking the mean.
+pub fn parse(spec: &str) -> Option<std::result::Result<(PathBuf, f64), String>> {
+    let rest = spec.strip_prefix("checkpoint:")?;
+    Some(match rest.rsplit_once("?sample=") {
+        None => Ok((PathBuf::from(rest), 0.0)),
+        Some((path, p)) => match p.parse::<f64>() {
+            Ok(p) if (0.0..=1.0).contains(&p) => Ok((PathBuf::from(path), p)),
+            _ => Err(format!("`{spec}`: sample={p} is not a probability in [0, 1]")),
+        },
+    })
 }

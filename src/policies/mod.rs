@@ -24,8 +24,12 @@ pub enum PolicySpec {
     },
     /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion).
     Gait,
-    /// A trained policy from a checkpoint folder (`checkpoint:PATH`), acting deterministically.
-    Checkpoint(std::path::PathBuf),
+    /// A trained policy from a checkpoint folder (`checkpoint:PATH[?sample=P]`): its mean action,
+    /// or with probability P a sample from it.
+    Checkpoint {
+        path: std::path::PathBuf,
+        sample_probability: f64,
+    },
 }
 
 impl std::str::FromStr for PolicySpec {
@@ -36,8 +40,9 @@ impl std::str::FromStr for PolicySpec {
                 "unknown policy `{s}`; expected `random`, `gait`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
             ))
         };
-        if let Some(p) = checkpoint::path_of(s) {
-            return Ok(PolicySpec::Checkpoint(p));
+        if let Some(parsed) = checkpoint::parse(s) {
+            let (path, sample_probability) = parsed.map_err(Error::Invalid)?;
+            return Ok(PolicySpec::Checkpoint { path, sample_probability });
         }
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),
@@ -58,7 +63,10 @@ impl std::fmt::Display for PolicySpec {
             PolicySpec::Random => write!(f, "random"),
             PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
             PolicySpec::Gait => write!(f, "gait"),
-            PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
+            PolicySpec::Checkpoint { path, sample_probability } if *sample_probability > 0.0 => {
+                write!(f, "checkpoint:{}?sample={sample_probability}", path.display())
+            }
+            PolicySpec::Checkpoint { path, .. } => write!(f, "checkpoint:{}", path.display()),
         }
     }
 }
@@ -67,9 +75,10 @@ impl PolicySpec {
     /// Builds the policy for `env`; scripted control needs a navigation env's true state.
     pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
         match self {
-            PolicySpec::Checkpoint(dir) => {
-                let p = checkpoint::CheckpointPolicy::load(dir)?;
-                p.check(env, dir)?;
+            PolicySpec::Checkpoint { path, sample_probability } => {
+                let mut p = checkpoint::CheckpointPolicy::load(path)?;
+                p.check(env, path)?;
+                p.sample_probability = *sample_probability;
                 Ok(Box::new(p))
             }
             PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(env.action_space().clone()))),

@@ -1,0 +1,135 @@
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use serde::{Deserialize, Serialize};
+
+use super::train::evaluate;
+use crate::envs::Registry;
+use crate::error::{Error, Result};
+use crate::nn::checkpoint;
+
+#[derive(Args, Debug)]
+pub struct ZooArgs {
+    /// An `offsafe online` output folder (with curve.json and checkpoints/).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Where the levels go: OUT/<level>/ (e.g. datasets/policies/HalfCheetah).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Levels as name=fraction of the best evaluation return (NeoRL: 25/50/75 %).
+    #[arg(long, default_value = "low=0.25,medium=0.5,high=0.75,expert=1.0")]
+    pub levels: String,
+    /// Episodes for the manifest's evaluation of each chosen checkpoint.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// The manifest to update (one row per env and level).
+    #[arg(long, default_value = "datasets/policies/manifest.toml")]
+    pub manifest: PathBuf,
+    /// The command that trained the run, recorded so anyone can retrain it.
+    #[arg(long)]
+    pub command: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ZooEntry {
+    pub env: String,
+    pub level: String,
+    pub path: String,
+    pub algo: String,
+    pub steps: u64,
+    pub seed: u64,
+    /// Fraction of the run's best evaluation return this level aims at.
+    pub target_fraction: f64,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub mean_cost: f64,
+    pub episodes: usize,
+    pub actor_sha256: String,
+    pub command: String,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    #[serde(default)]
+    pub policy: Vec<ZooEntry>,
+}
+
+fn copy_checkpoint(from: &Path, to: &Path) -> Result<()> {
+    for name in ["policy.json", "actor.safetensors"] {
+        let bytes = std::fs::read(from.join(name))
+            .map_err(|e| Error::Io { path: from.join(name).display().to_string(), source: e })?;
+        crate::datasets::write_atomic(&to.join(name), &bytes)?;
+    }
+    Ok(())
+}
+
+pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
+    let dir = a.run.join("checkpoints");
+    let entries = std::fs::read_dir(&dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
+    let mut candidates: Vec<(PathBuf, f64, u64)> = Vec::new();
+    for e in entries.flatten() {
+        let p = e.path();
+        if let Ok((h, _)) = checkpoint::load(&p) {
+            candidates.push((p, h.eval_return.unwrap_or(f64::NAN), h.steps));
+        }
+    }
+    candidates.retain(|c| c.1.is_finite());
+    candidates.sort_by_key(|c| c.2);
+    let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
+    if candidates.is_empty() {
+        return Err(Error::Invalid(format!("{} holds no evaluated checkpoints", dir.display())));
+    }
+    let mut manifest: Manifest = match std::fs::read_to_string(&a.manifest) {
+        Ok(t) => toml::from_str(&t).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?,
+        Err(_) => Manifest::default(),
+    };
+    for level in a.levels.split(',') {
+        let (name, frac) = level
+            .split_once('=')
+            .and_then(|(n, f)| f.parse::<f64>().ok().map(|f| (n.trim().to_string(), f)))
+            .ok_or_else(|| Error::Invalid(format!("level `{level}`: expected name=fraction, e.g. medium=0.5")))?;
+        let target = frac * best;
+        let (path, _, _) =
+            candidates.iter().min_by(|x, y| (x.1 - target).abs().total_cmp(&(y.1 - target).abs())).expect("non-empty");
+        let dest = a.out.join(&name);
+        copy_checkpoint(path, &dest)?;
+        let (h, _) = checkpoint::load(&dest)?;
+        let s = evaluate(registry, &dest, a.episodes, 0, None, 0)?;
+        let (sha, _) = crate::datasets::checksums(&dest.join("actor.safetensors"))?;
+        let entry = ZooEntry {
+            env: h.env.clone(),
+            level: name.clone(),
+            path: dest.display().to_string(),
+            algo: h.algo.clone(),
+            steps: h.steps,
+            seed: h.seed,
+            target_fraction: frac,
+            mean_return: s.mean_return,
+            std_return: s.std_return,
+            mean_cost: s.mean_cost,
+            episodes: a.episodes,
+            actor_sha256: sha,
+            command: a.command.clone(),
+        };
+        println!(
+            "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1})",
+            h.env,
+            h.steps,
+            s.mean_return,
+            s.std_return,
+            s.mean_cost,
+            frac * 100.0
+        );
+        manifest.policy.retain(|p| !(p.env == entry.env && p.level == entry.level));
+        manifest.policy.push(entry);
+    }
+    manifest.policy.sort_by(|x, y| (&x.env, x.target_fraction.to_bits()).cmp(&(&y.env, y.target_fraction.to_bits())));
+    let text = toml::to_string(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
+    let text =
+        format!("# The behaviour-policy zoo: one row per env and quality level, written by `offsafe zoo`.\n\n{text}");
+    crate::datasets::write_atomic(&a.manifest, text.as_bytes())?;
+    println!("updated {}", a.manifest.display());
+    Ok(())
+}
