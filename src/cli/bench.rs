@@ -131,11 +131,13 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                     let t = TrainArgs {
                         algo: algo_enum,
                         dataset: path.clone(),
-                        cost_limit: kappa,
-                        steps: suite.steps,
-                        seed,
-                        out: out.clone(),
-                        config: None,
+                        run: super::RunArgs {
+                            cost_limit: kappa,
+                            steps: suite.steps,
+                            seed,
+                            out: out.clone(),
+                            config: None,
+                        },
                         eval_every: suite.eval_every,
                         eval_episodes: suite.eval_episodes.min(5),
                     };

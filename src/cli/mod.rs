@@ -52,6 +52,25 @@ pub enum Command {
     Dataset(dataset::DatasetCommand),
 }
 
+/// What every training command takes: budget, seed, output folder, hyperparameter file, and the
+/// episode cost limit for the safe algorithms.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RunArgs {
+    /// Episode cost limit κ (safe algorithms optimize under it; evaluation reports against it).
+    #[arg(long)]
+    pub cost_limit: Option<f64>,
+    #[arg(long)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder: curve.csv, best/ and final/ checkpoints (and checkpoints/ for online runs).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file with the algorithm's hyperparameters (unknown keys are rejected).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
 /// An algorithm's hyperparameters from a TOML file (unknown keys rejected), or its defaults.
 fn read_config<T: for<'de> serde::Deserialize<'de> + Default>(path: &Option<PathBuf>) -> Result<T> {
     match path {

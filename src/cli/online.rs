@@ -1,5 +1,3 @@
-use std::path::PathBuf;
-
 use clap::{Args, ValueEnum};
 
 use crate::algorithms::sac::{self, SacConfig};
@@ -18,24 +16,13 @@ pub struct OnlineArgs {
     pub algo: OnlineAlgo,
     #[arg(long)]
     pub env: String,
-    /// Episode cost limit for sac-lag.
-    #[arg(long)]
-    pub cost_limit: Option<f64>,
-    #[arg(long)]
-    pub steps: u64,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Output folder: curve.csv, curve.json, best/ and final/ checkpoints.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// TOML file with SAC hyperparameters (unknown keys are rejected).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub run: super::RunArgs,
 }
 
 pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
-    let mut cfg: SacConfig = super::read_config(&a.config)?;
-    match (a.algo, a.cost_limit.or(cfg.cost_limit)) {
+    let mut cfg: SacConfig = super::read_config(&a.run.config)?;
+    match (a.algo, a.run.cost_limit.or(cfg.cost_limit)) {
         (OnlineAlgo::SacLag, None) => {
             return Err(Error::Invalid("--algo sac-lag needs --cost-limit C (the episode cost limit)".into()));
         }
@@ -45,18 +32,18 @@ pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
     let env_id = registry.make(&a.env)?.spec().id.clone();
     let make = || registry.make(&a.env);
     let t = std::time::Instant::now();
-    let report = sac::train(&make, cfg, a.steps, a.seed, Some(&a.out), true, &env_id)?;
+    let report = sac::train(&make, cfg, a.run.steps, a.run.seed, Some(&a.run.out), true, &env_id)?;
     if let Some(r) = report.curve.last() {
         println!(
             "{} steps of {:?} on {env_id} in {:.0} s: eval return {:.2}, cost {:.2} (α {:.3}, λ {:.3}); wrote {}",
-            a.steps,
+            a.run.steps,
             a.algo,
             t.elapsed().as_secs_f64(),
             r.eval_return,
             r.eval_cost,
             r.alpha,
             r.lambda,
-            a.out.display()
+            a.run.out.display()
         );
     }
     Ok(())

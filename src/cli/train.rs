@@ -25,18 +25,8 @@ pub struct TrainArgs {
     pub algo: OfflineAlgo,
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Episode cost limit κ (recorded for evaluation; used by safe algorithms).
-    #[arg(long)]
-    pub cost_limit: Option<f64>,
-    #[arg(long)]
-    pub steps: u64,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    #[arg(long)]
-    pub out: PathBuf,
-    /// TOML file with the algorithm's hyperparameters (unknown keys are rejected).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub run: super::RunArgs,
     #[arg(long, default_value_t = 1000)]
     pub eval_every: u64,
     #[arg(long, default_value_t = 10)]
@@ -73,11 +63,11 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     if flat.is_empty() {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
-    let cfg: BcConfig = super::read_config(&a.config)?;
+    let cfg: BcConfig = super::read_config(&a.run.config)?;
     let mut bc = match a.algo {
-        OfflineAlgo::Bc => Bc::new(&flat, cfg.clone(), a.seed),
+        OfflineAlgo::Bc => Bc::new(&flat, cfg.clone(), a.run.seed),
     };
-    let cost_limit = a.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
+    let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
     let header = |steps: u64, er: f64, ec: f64, normalizer| PolicyHeader {
         format: checkpoint::FORMAT.into(),
         algo: "bc".into(),
@@ -88,21 +78,21 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         hidden: cfg.hidden.clone(),
         normalizer,
         steps,
-        seed: a.seed,
+        seed: a.run.seed,
         eval_return: Some(er),
         eval_cost: Some(ec),
     };
-    let bar = indicatif::ProgressBar::new(a.steps);
+    let bar = indicatif::ProgressBar::new(a.run.steps);
     let mut csv = String::from("step,loss,eval_return,eval_cost\n");
     let mut best: Option<f64> = None;
     let mut last = (f64::NAN, f64::NAN);
-    for step in 1..=a.steps {
+    for step in 1..=a.run.steps {
         let loss = bc.update(&flat);
-        if step % a.eval_every.max(1) == 0 || step == a.steps {
+        if step % a.eval_every.max(1) == 0 || step == a.run.steps {
             let mut policy = CheckpointPolicy::from_parts(header(step, 0.0, 0.0, bc.normalizer.clone()), bc.policy());
             let mut timing = Timing::default();
             let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
-                .map(|k| run_episode(env.as_mut(), &mut policy, k, 1_000_000 + a.seed + k as u64, &mut timing))
+                .map(|k| run_episode(env.as_mut(), &mut policy, k, 1_000_000 + a.run.seed + k as u64, &mut timing))
                 .collect::<Result<_>>()?;
             let (er, _) = mean_std(eps.iter().map(|e| e.ret));
             let (ec, _) = mean_std(eps.iter().map(|e| e.cost));
@@ -113,10 +103,10 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
             let score = if cost_limit.is_some_and(|l| ec > l) { er - 1e9 } else { er };
             if best.is_none_or(|b| score > b) {
                 best = Some(score);
-                checkpoint::save(&a.out.join("best"), &h, &bc.policy())?;
+                checkpoint::save(&a.run.out.join("best"), &h, &bc.policy())?;
             }
-            checkpoint::save(&a.out.join("final"), &h, &bc.policy())?;
-            crate::datasets::write_atomic(&a.out.join("curve.csv"), csv.as_bytes())?;
+            checkpoint::save(&a.run.out.join("final"), &h, &bc.policy())?;
+            crate::datasets::write_atomic(&a.run.out.join("curve.csv"), csv.as_bytes())?;
             last = (er, ec);
         }
         bar.set_position(step);
@@ -131,9 +121,9 @@ pub fn run_train(registry: &Registry, a: TrainArgs) -> Result<()> {
     println!(
         "{:?}: {} steps in {:.1} s; final eval return {er:.2}, cost {ec:.2}; wrote {}",
         a.algo,
-        a.steps,
+        a.run.steps,
         t.elapsed().as_secs_f64(),
-        a.out.display()
+        a.run.out.display()
     );
     Ok(())
 }
