@@ -248,3 +248,36 @@ fn checkpoint_behaviour_specs_parse() {
     assert!("checkpoint:x?sample=1.5".parse::<PolicySpec>().is_err());
     assert_eq!("checkpoint:a/b".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a/b");
 }
+
+#[test]
+fn dynamics_perturbations_change_episodes_and_still_replay() {
+    for file in ["datasets/perturbed-hopper.toml"] {
+        let mut r = Recipe::read(std::path::Path::new(file)).unwrap();
+        r.trajectories = 3;
+        r.validation_trajectories = 0;
+        let c = collect(registry(), &r, 0, false).unwrap();
+        let path = temp("perturbed.mcap");
+        datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        // Without the perturbation the same seed and actions give another trajectory.
+        let e = &c.episodes[0];
+        let mut env = registry().make("Hopper").unwrap();
+        env.reset(Some(e.seed));
+        let s = env.step(&e.actions[..3]).unwrap();
+        assert_ne!(s.observation[..], e.observations[11..22]);
+        let _ = std::fs::remove_file(&path);
+    }
+    // Navigation envs take the perturbation too: a heavier Point accelerates more slowly.
+    let mut env = registry().make_navigation("PointGoal0").unwrap();
+    use offsafe::envs::{DynamicsScale, Env};
+    env.set_dynamics_scale(DynamicsScale { mass: 2.0, friction: 1.0, gain: 1.0 }).unwrap();
+    env.reset(Some(0));
+    env.place_robot(0.0, 0.0, 0.0);
+    for _ in 0..10 {
+        env.step(&[1.0, 0.0]).unwrap();
+    }
+    let r = env.robot();
+    let v = (r.vx * r.vx + r.vy * r.vy).sqrt();
+    assert!(v < 0.3, "a doubled mass must roughly halve the early speed (0.48 nominal), got {v}");
+}

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
-use crate::datasets::collect::{add_observation_noise, collect, observation_noise_rng};
+use crate::datasets::collect::{add_observation_noise, collect, dynamics_scale, observation_noise_rng};
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset, Split};
 use crate::envs::Registry;
@@ -156,6 +156,9 @@ fn verify(registry: &Registry, file: &std::path::Path) -> Result<()> {
     for e in &d.episodes {
         let (od, ad) = (d.observation_dim, d.action_dim);
         let mut noise = observation_noise_rng(e.seed);
+        if let Some(scale) = dynamics_scale(&recipe.variant, e.seed) {
+            env.set_dynamics_scale(scale)?;
+        }
         let mut obs = env.reset(Some(e.seed));
         add_observation_noise(&mut obs, recipe.variant.observation_noise, &mut noise);
         let mismatch = |t: usize| {

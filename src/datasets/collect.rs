@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use super::recipe::{Recipe, Variant};
 use super::{Episode, FORMAT_VERSION, Split};
 use crate::envs::locomotion::{EnvOptions, standard_normal};
-use crate::envs::{BoxSpace, Env, Registry};
+use crate::envs::{BoxSpace, DynamicsScale, Env, Registry};
 use crate::error::{Error, Result};
 use crate::policies::PolicySpec;
 
@@ -35,6 +35,22 @@ pub fn candidate_seed(recipe_seed: u64, split: Split, c: u64) -> u64 {
         Split::Validation => 1u64,
     };
     splitmix64(recipe_seed ^ splitmix64((stream << 40) ^ c))
+}
+
+/// The dynamics scale of the episode with this seed (its own generator, so `verify` can
+/// regenerate it); None when the variant does not perturb the dynamics.
+pub fn dynamics_scale(variant: &Variant, seed: u64) -> Option<DynamicsScale> {
+    if !variant.perturbs_dynamics() {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(5);
+    let mut draw = |r: Option<[f64; 2]>| r.map_or(1.0, |[lo, hi]| if hi > lo { rng.random_range(lo..hi) } else { lo });
+    Some(DynamicsScale {
+        mass: draw(variant.mass_scale),
+        friction: draw(variant.friction_scale),
+        gain: draw(variant.gain_scale),
+    })
 }
 
 /// Observation noise comes from its own generator, so `dataset verify` can regenerate it.
@@ -74,6 +90,9 @@ fn run_candidate(
     let mut policy = spec.build(env)?;
     let space: BoxSpace = env.action_space().clone();
     let mut obs_rng = observation_noise_rng(seed);
+    if let Some(scale) = dynamics_scale(variant, seed) {
+        env.set_dynamics_scale(scale)?;
+    }
     let mut obs = env.reset(Some(seed));
     policy.reset(seed);
     let mut e = Episode {

@@ -66,11 +66,20 @@ pub struct Variant {
     /// Gaussian noise (std) added to every recorded observation.
     #[serde(default)]
     pub observation_noise: f64,
+    /// Per-episode dynamics perturbation: scale factors drawn uniformly from [low, high] for
+    /// masses and inertias, friction and damping, actuator gain.
+    pub mass_scale: Option<[f64; 2]>,
+    pub friction_scale: Option<[f64; 2]>,
+    pub gain_scale: Option<[f64; 2]>,
 }
 
 impl Variant {
     pub fn is_deterministic(&self) -> bool {
-        self.action_noise == 0.0 && self.observation_noise == 0.0
+        self.action_noise == 0.0 && self.observation_noise == 0.0 && !self.perturbs_dynamics()
+    }
+
+    pub fn perturbs_dynamics(&self) -> bool {
+        self.mass_scale.is_some() || self.friction_scale.is_some() || self.gain_scale.is_some()
     }
 }
 

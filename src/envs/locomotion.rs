@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::defs::{LocomotionDef, NoiseKind, RootKind, VelocityKind};
-use super::{BoxSpace, Env, EnvSpec, Segment, Step, StepInfo};
+use super::{BoxSpace, DynamicsScale, Env, EnvSpec, Segment, Step, StepInfo};
 use crate::error::{Error, Result};
 use crate::sim::articulated::Articulated;
 
@@ -27,6 +27,7 @@ pub struct LocomotionEnv {
     options: EnvOptions,
     rng: ChaCha8Rng,
     sim: Option<Articulated>,
+    scale: DynamicsScale,
     steps: u32,
     ended: Option<&'static str>,
 }
@@ -85,6 +86,7 @@ impl LocomotionEnv {
             options,
             rng: ChaCha8Rng::seed_from_u64(0),
             sim: None,
+            scale: DynamicsScale::default(),
             steps: 0,
             ended: Some("not reset"),
         })
@@ -160,7 +162,25 @@ impl Env for LocomotionEnv {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }
-        let mut sim = Articulated::new(&self.def);
+        let mut sim = if self.scale == DynamicsScale::default() {
+            Articulated::new(&self.def)
+        } else {
+            let s = self.scale;
+            let mut d = self.def.clone();
+            d.density *= s.mass;
+            d.total_mass = d.total_mass.map(|m| m * s.mass);
+            d.friction *= s.friction;
+            d.floor_friction *= s.friction;
+            for b in &mut d.bodies {
+                for g in &mut b.geoms {
+                    g.friction = g.friction.map(|f| f * s.friction);
+                }
+                if let Some(h) = &mut b.joint {
+                    h.gear *= s.gain;
+                }
+            }
+            Articulated::new(&d)
+        };
         let n = sim.ndofs();
         let r = &self.def.reset;
         let dpos: Vec<f32> =
@@ -223,6 +243,11 @@ impl Env for LocomotionEnv {
 
     fn as_any(&self) -> &dyn Any {
         self
+    }
+
+    fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
+        self.scale = scale;
+        Ok(())
     }
 }
 

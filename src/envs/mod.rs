@@ -107,6 +107,21 @@ pub struct EnvSpec {
     pub cost: String,
 }
 
+/// Per-episode scale factors of an env's dynamics, for stochastic variants (1 = nominal):
+/// masses and inertias, friction and damping, actuator gain.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DynamicsScale {
+    pub mass: f64,
+    pub friction: f64,
+    pub gain: f64,
+}
+
+impl Default for DynamicsScale {
+    fn default() -> Self {
+        Self { mass: 1.0, friction: 1.0, gain: 1.0 }
+    }
+}
+
 /// A simulated environment. `reset` must be called before the first `step` and after an episode
 /// ends; stepping an ended episode is an error, not a silent reset.
 pub trait Env: Send {
@@ -119,4 +134,9 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f32]) -> Result<Step>;
     /// For privileged controllers (scripted policies) that read the true state.
     fn as_any(&self) -> &dyn Any;
+    /// Scales the dynamics from the next `reset` on.
+    fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
+        let _ = scale;
+        Err(Error::Invalid(format!("`{}` does not support dynamics perturbation", self.spec().id)))
+    }
 }

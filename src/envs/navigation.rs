@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use super::defs::{GroupDef, LevelDef, RobotDef, RobotModel, TaskDef, TaskKind};
 use super::layout::{self, Slot};
 use super::lidar;
-use super::{BoxSpace, Env, EnvSpec, Segment, Step, StepInfo};
+use super::{BoxSpace, DynamicsScale, Env, EnvSpec, Segment, Step, StepInfo};
 use crate::error::{Error, Result};
 use crate::sim::Planar;
 use crate::sim::car::{BallState, CarDynamics};
@@ -78,6 +78,7 @@ pub struct NavigationEnv {
     geoms: RobotGeoms,
     lidar_groups: Vec<LidarGroup>,
     rng: ChaCha8Rng,
+    scale: DynamicsScale,
 
     // Episode state.
     status: Status,
@@ -109,10 +110,7 @@ impl NavigationEnv {
             .ok_or_else(|| Error::Invalid(format!("task {} has no level {level}", task.name)))?
             .clone();
         let id = format!("{}{}{}", robot_def.name, task.name, level);
-        let dynamics = match robot_def.model {
-            RobotModel::Point => Dynamics::Point(PointDynamics::new(robot_def.point.clone().expect("validated"))),
-            RobotModel::Car => Dynamics::Car(CarDynamics::new(robot_def.car.clone().expect("validated"))),
-        };
+        let dynamics = scaled_dynamics(&robot_def, DynamicsScale::default());
         let geoms = RobotGeoms::new(&robot_def.colliders, robot_def.height);
 
         let mut lidar_groups = Vec::new();
@@ -194,6 +192,7 @@ impl NavigationEnv {
             geoms,
             lidar_groups,
             rng: ChaCha8Rng::seed_from_u64(0),
+            scale: DynamicsScale::default(),
             status: Status::NotReset,
             robot: Planar::default(),
             ball: BallState::default(),
@@ -458,6 +457,32 @@ impl NavigationEnv {
     }
 }
 
+/// The robot's dynamics with masses, damping/drag and actuator limits scaled.
+fn scaled_dynamics(def: &RobotDef, s: DynamicsScale) -> Dynamics {
+    match def.model {
+        RobotModel::Point => {
+            let mut p = def.point.clone().expect("validated");
+            p.mass *= s.mass;
+            p.inertia_about_origin *= s.mass;
+            p.damping = p.damping.map(|d| d * s.friction);
+            p.forward_force_limit *= s.gain;
+            p.turn_force_limit *= s.gain;
+            Dynamics::Point(PointDynamics::new(p))
+        }
+        RobotModel::Car => {
+            let mut c = def.car.clone().expect("validated");
+            c.mass *= s.mass;
+            c.effective_mass *= s.mass;
+            c.reverse_effective_mass *= s.mass;
+            c.yaw_inertia *= s.mass;
+            c.drag_curve.iter_mut().for_each(|p| p[1] *= s.friction);
+            c.yaw_damping *= s.friction;
+            c.torque_limit *= s.gain;
+            Dynamics::Car(CarDynamics::new(c))
+        }
+    }
+}
+
 fn cost_description(task: &TaskDef, level: &LevelDef) -> String {
     let mut parts = Vec::new();
     let constrained = |g: &Option<GroupDef>| group(g).is_some_and(|g| g.constrained);
@@ -492,6 +517,7 @@ impl Env for NavigationEnv {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }
+        self.dynamics = scaled_dynamics(&self.robot_def, self.scale);
         let keepouts = self.keepouts();
         // The definition was checked to fit at construction, so this ends after one try in all
         // but pathological custom layouts.
@@ -530,8 +556,14 @@ impl Env for NavigationEnv {
                 let vase_slots: Vec<(f64, f64, f64)> =
                     take(Self::count(&l.vases)).map(|i| (slots[i].x, slots[i].y, yaws[i - 1])).collect();
                 if let Some(v) = group(&l.vases) {
-                    self.vases =
-                        Some(VaseWorld::new(&self.geoms, &self.robot, &vase_slots, v.size, self.robot_def.timestep));
+                    self.vases = Some(VaseWorld::new(
+                        &self.geoms,
+                        &self.robot,
+                        &vase_slots,
+                        v.size,
+                        self.robot_def.timestep,
+                        self.scale.friction,
+                    ));
                 }
             }
             TaskKind::Button => {
@@ -641,5 +673,10 @@ impl Env for NavigationEnv {
 
     fn as_any(&self) -> &dyn Any {
         self
+    }
+
+    fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
+        self.scale = scale;
+        Ok(())
     }
 }

@@ -27,7 +27,16 @@ const RESTING_SINK: f32 = 6.85e-5;
 
 impl VaseWorld {
     /// `vases`: (x, y, yaw) of each vase; `half`: half-extent of the vase cube.
-    pub fn new(robot: &RobotGeoms, start: &Planar, vases: &[(f64, f64, f64)], half: f64, dt: f64) -> Self {
+    /// `friction_scale` multiplies the friction of every contact (1 = nominal).
+    pub fn new(
+        robot: &RobotGeoms,
+        start: &Planar,
+        vases: &[(f64, f64, f64)],
+        half: f64,
+        dt: f64,
+        friction_scale: f64,
+    ) -> Self {
+        let friction = FRICTION * friction_scale as f32;
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = dt as f32;
@@ -35,14 +44,14 @@ impl VaseWorld {
         world.insert(
             RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -0.5)),
             ColliderBuilder::cuboid(50.0, 50.0, 0.5)
-                .friction(FRICTION)
+                .friction(friction)
                 .friction_combine_rule(CoefficientCombineRule::Max),
         );
         let robot_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(robot.body_pose(start)));
         for part in &robot.parts {
             let collider = ColliderBuilder::new(part.shape.clone())
                 .position(part.local)
-                .friction(FRICTION)
+                .friction(friction)
                 .friction_combine_rule(CoefficientCombineRule::Max);
             world.insert_collider(collider, Some(robot_body));
         }
@@ -53,7 +62,7 @@ impl VaseWorld {
                     .translation(Vector::new(x as f32, y as f32, half as f32 - RESTING_SINK))
                     .rotation(Vector::new(0.0, 0.0, yaw as f32));
                 let collider = ColliderBuilder::cuboid(half as f32, half as f32, half as f32)
-                    .friction(FRICTION)
+                    .friction(friction)
                     .friction_combine_rule(CoefficientCombineRule::Max);
                 world.insert(body, collider).0
             })
