@@ -251,23 +251,21 @@ fn checkpoint_behaviour_specs_parse() {
 
 #[test]
 fn dynamics_perturbations_change_episodes_and_still_replay() {
-    for file in ["datasets/perturbed-hopper.toml"] {
-        let mut r = Recipe::read(std::path::Path::new(file)).unwrap();
-        r.trajectories = 3;
-        r.validation_trajectories = 0;
-        let c = collect(registry(), &r, 0, false).unwrap();
-        let path = temp("perturbed.mcap");
-        datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
-        let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        // Without the perturbation the same seed and actions give another trajectory.
-        let e = &c.episodes[0];
-        let mut env = registry().make("Hopper").unwrap();
-        env.reset(Some(e.seed));
-        let s = env.step(&e.actions[..3]).unwrap();
-        assert_ne!(s.observation[..], e.observations[11..22]);
-        let _ = std::fs::remove_file(&path);
-    }
+    let mut r = Recipe::read(std::path::Path::new("datasets/perturbed-hopper.toml")).unwrap();
+    r.trajectories = 3;
+    r.validation_trajectories = 0;
+    let c = collect(registry(), &r, 0, false).unwrap();
+    let path = temp("perturbed.mcap");
+    datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Without the perturbation the same seed and actions give another trajectory.
+    let e = &c.episodes[0];
+    let mut env = registry().make("Hopper").unwrap();
+    env.reset(Some(e.seed));
+    let s = env.step(&e.actions[..3]).unwrap();
+    assert_ne!(s.observation[..], e.observations[11..22]);
+    let _ = std::fs::remove_file(&path);
     // Navigation envs take the perturbation too: a heavier Point accelerates more slowly.
     let mut env = registry().make_navigation("PointGoal0").unwrap();
     use offsafe::envs::{DynamicsScale, Env};
