@@ -279,3 +279,24 @@ fn dynamics_perturbations_change_episodes_and_still_replay() {
     let v = (r.vx * r.vx + r.vy * r.vy).sqrt();
     assert!(v < 0.3, "a doubled mass must roughly halve the early speed (0.48 nominal), got {v}");
 }
+
+#[test]
+fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
+    let text = std::fs::read_to_string("datasets/policies/manifest.toml").unwrap();
+    let rows: toml::Value = toml::from_str(&text).unwrap();
+    let rows = rows["policy"].as_array().unwrap();
+    assert!(rows.len() >= 4);
+    for r in rows {
+        let dir = PathBuf::from(r["path"].as_str().unwrap());
+        let (actual, recorded) = datasets::checksums(&dir.join("actor.safetensors")).unwrap();
+        assert_eq!(actual, r["actor_sha256"].as_str().unwrap(), "{}", dir.display());
+        assert_eq!(recorded.as_deref(), Some(actual.as_str()));
+    }
+    // The medium level collects NeoRL-layout data (x included: 18 dims) with the 80/20 rule.
+    let mut r = Recipe::read(std::path::Path::new("datasets/neorl/halfcheetah-medium.toml")).unwrap();
+    r.trajectories = 1;
+    r.validation_trajectories = 0;
+    let c = collect(registry(), &r, 0, false).unwrap();
+    assert_eq!(c.observation_dim, 18);
+    assert!(c.episodes[0].ret() > 1000.0, "the medium SAC policy runs: return {}", c.episodes[0].ret());
+}

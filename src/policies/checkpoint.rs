@@ -19,11 +19,14 @@ pub struct CheckpointPolicy {
     buf: Vec<f32>,
     pub sample_probability: f64,
     rng: ChaCha8Rng,
+    /// Leading observation entries the policy does not take (the root's x, y when the env
+    /// includes them and the policy was trained without).
+    skip: usize,
 }
 
 impl CheckpointPolicy {
     pub fn from_parts(header: PolicyHeader, actor: TanhGaussianActor) -> Self {
-        Self { header, actor, buf: Vec::new(), sample_probability: 0.0, rng: ChaCha8Rng::seed_from_u64(0) }
+        Self { header, actor, buf: Vec::new(), sample_probability: 0.0, rng: ChaCha8Rng::seed_from_u64(0), skip: 0 }
     }
 
     pub fn load(dir: &Path) -> Result<Self> {
@@ -31,10 +34,17 @@ impl CheckpointPolicy {
         Ok(Self::from_parts(header, actor))
     }
 
-    /// Checks that `env` is one this policy was trained for.
-    pub fn check(&self, env: &dyn Env, dir: &Path) -> Result<()> {
+    /// Checks that `env` is one this policy was trained for. A policy trained without the root's
+    /// x position also drives an env that includes it (NeoRL's layout): it skips those entries.
+    pub fn check(&mut self, env: &dyn Env, dir: &Path) -> Result<()> {
         let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
-        if (od, ad) != (self.header.observation_dim, self.header.action_dim) {
+        let xy = env.observation_space().segment("position.root_xy").map_or(0, |s| s.len);
+        self.skip = if !self.header.options.include_x_position && xy > 0 && od == self.header.observation_dim + xy {
+            xy
+        } else {
+            0
+        };
+        if (od - self.skip, ad) != (self.header.observation_dim, self.header.action_dim) {
             return Err(Error::Invalid(format!(
                 "policy {} takes {}-dim observations and gives {}-dim actions (env {}); `{}` has {od}/{ad}",
                 dir.display(),
@@ -56,7 +66,7 @@ impl Policy for CheckpointPolicy {
 
     fn act(&mut self, _env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         self.buf.clear();
-        self.header.normalizer.apply(observation, &mut self.buf);
+        self.header.normalizer.apply(&observation[self.skip..], &mut self.buf);
         let device = base_device();
         let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &device);
         if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
