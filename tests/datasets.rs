@@ -74,6 +74,9 @@ fn smaller_sizes_are_nested_prefixes() {
         c.episodes.iter().filter(|e| e.split == Split::Train).cloned().collect::<Vec<_>>()
     };
     assert_eq!(train(&small)[..], train(&large)[..5]);
+    // The loader's prefix gives the same episodes.
+    let loaded = Dataset::from_bytes(&large.to_bytes().unwrap()).unwrap();
+    assert_eq!(loaded.prefix(5).episodes, train(&small));
     // Validation comes from its own stream: the same two episodes for both sizes.
     let val = |c: &datasets::collect::Collection| {
         c.episodes.iter().filter(|e| e.split == Split::Validation).cloned().collect::<Vec<_>>()

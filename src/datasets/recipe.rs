@@ -74,10 +74,6 @@ pub struct Variant {
 }
 
 impl Variant {
-    pub fn is_deterministic(&self) -> bool {
-        self.action_noise == 0.0 && self.observation_noise == 0.0 && !self.perturbs_dynamics()
-    }
-
     pub fn perturbs_dynamics(&self) -> bool {
         self.mass_scale.is_some() || self.friction_scale.is_some() || self.gain_scale.is_some()
     }

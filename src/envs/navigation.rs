@@ -310,9 +310,6 @@ impl NavigationEnv {
     pub fn steps(&self) -> u32 {
         self.steps
     }
-    pub fn rapier_steps(&self) -> u64 {
-        self.vases.as_ref().map_or(0, |v| v.steps_taken)
-    }
 
     /// Test and tooling hook: puts the robot at rest at (x, y, yaw) without ending the episode.
     pub fn place_robot(&mut self, x: f64, y: f64, yaw: f64) {

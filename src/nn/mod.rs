@@ -13,8 +13,6 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData, activation};
 use rand::Rng;
 
-pub use burn::module::Module as BurnModule;
-
 /// The training device: flex (CPU) with autodiff unless a GPU feature is chosen.
 pub fn train_device() -> Device {
     base_device().autodiff()

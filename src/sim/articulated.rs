@@ -216,10 +216,6 @@ impl Articulated {
         self.actuators.len()
     }
 
-    pub fn num_hinges(&self) -> usize {
-        self.hinges.len()
-    }
-
     /// One physics step with actuator commands `action` (already clipped to [−1, 1]).
     pub fn step(&mut self, action: &[f64]) {
         for &h in &self.bodies {

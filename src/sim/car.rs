@@ -116,8 +116,4 @@ impl CarDynamics {
             ball.rotation = (ball.rotation * DQuat::from_axis_angle(local / local.length(), angle)).normalize();
         }
     }
-
-    pub fn params(&self) -> &CarParams {
-        &self.p
-    }
 }

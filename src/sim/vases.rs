@@ -15,8 +15,6 @@ pub struct VaseWorld {
     robot: RigidBodyHandle,
     vases: Vec<RigidBodyHandle>,
     half: f64,
-    /// Number of Rapier steps taken (for profiling and tests).
-    pub steps_taken: u64,
 }
 
 const FRICTION: f32 = 1.0;
@@ -67,7 +65,7 @@ impl VaseWorld {
                 world.insert(body, collider).0
             })
             .collect();
-        Self { world, robot: robot_body, vases: handles, half, steps_taken: 0 }
+        Self { world, robot: robot_body, vases: handles, half }
     }
 
     pub fn len(&self) -> usize {
@@ -97,7 +95,6 @@ impl VaseWorld {
         body.set_position(robot.body_pose(prev), true);
         body.set_next_kinematic_position(robot.body_pose(next));
         self.world.step();
-        self.steps_taken += 1;
     }
 
     pub fn position(&self, i: usize) -> (f64, f64) {
