@@ -218,7 +218,7 @@ fn every_shipped_recipe_parses() {
             }
         }
     }
-    assert!(n >= 46, "{n} recipes");
+    assert!(n >= 51, "{n} recipes");
 }
 
 #[test]
@@ -288,7 +288,7 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
     let text = std::fs::read_to_string("datasets/policies/manifest.toml").unwrap();
     let rows: toml::Value = toml::from_str(&text).unwrap();
     let rows = rows["policy"].as_array().unwrap();
-    assert!(rows.len() >= 4);
+    assert!(rows.len() >= 8);
     for r in rows {
         let dir = PathBuf::from(r["path"].as_str().unwrap());
         let (actual, recorded) = datasets::checksums(&dir.join("actor.safetensors")).unwrap();
