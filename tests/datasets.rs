@@ -24,6 +24,11 @@ fn recipe(env: &str, n: usize, phi: Option<f64>) -> Recipe {
     Recipe::parse("test recipe", &text).unwrap()
 }
 
+/// Runs `offsafe dataset verify FILE`.
+fn verify(path: &std::path::Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(path).output().unwrap()
+}
+
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("offsafe-datasets-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -148,7 +153,7 @@ fn damaged_files_get_clear_errors() {
     let last = on_disk.len() - 20;
     on_disk[last] ^= 1;
     std::fs::write(&path, &on_disk).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    let out = verify(&path);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("differs from its manifest"));
     let _ = std::fs::remove_file(&path);
@@ -159,8 +164,6 @@ fn verify_replays_episodes_and_catches_a_tampered_action() {
     let c = collect(registry(), &recipe("PointButton1", 2, None), 0, false).unwrap();
     let path = temp("button.mcap");
     datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
-    let verify =
-        |p: &PathBuf| Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(p).output().unwrap();
     let out = verify(&path);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut episodes = c.episodes.clone();
@@ -229,7 +232,7 @@ fn a_noisy_variant_still_replays() {
     let c = collect(registry(), &r, 0, false).unwrap();
     let path = temp("noisy.mcap");
     datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    let out = verify(&path);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // The recorded observations carry the noise: they differ from a clean rollout's.
     let mut env = registry().make("CarGoal1").unwrap();
@@ -260,7 +263,7 @@ fn dynamics_perturbations_change_episodes_and_still_replay() {
     let c = collect(registry(), &r, 0, false).unwrap();
     let path = temp("perturbed.mcap");
     datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["dataset", "verify"]).arg(&path).output().unwrap();
+    let out = verify(&path);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // Without the perturbation the same seed and actions give another trajectory.
     let e = &c.episodes[0];

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
-use crate::datasets::collect::{add_observation_noise, collect, dynamics_scale, observation_noise_rng};
+use crate::datasets::collect::{EpisodeVariant, collect};
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset, Split};
 use crate::envs::Registry;
@@ -155,12 +155,7 @@ fn verify(registry: &Registry, file: &std::path::Path) -> Result<()> {
     let mut env = registry.make_with(&recipe.env, options)?;
     for e in &d.episodes {
         let (od, ad) = (d.observation_dim, d.action_dim);
-        let mut noise = observation_noise_rng(e.seed);
-        if let Some(scale) = dynamics_scale(&recipe.variant, e.seed) {
-            env.set_dynamics_scale(scale)?;
-        }
-        let mut obs = env.reset(Some(e.seed));
-        add_observation_noise(&mut obs, recipe.variant.observation_noise, &mut noise);
+        let (mut recorder, obs) = EpisodeVariant::reset(env.as_mut(), &recipe.variant, e.seed)?;
         let mismatch = |t: usize| {
             Error::Dataset(format!("episode {} ({:?}) diverges from its replay at step {t}", e.index, e.split))
         };
@@ -169,8 +164,7 @@ fn verify(registry: &Registry, file: &std::path::Path) -> Result<()> {
         }
         for t in 0..e.len() {
             let s = env.step(&e.actions[t * ad..(t + 1) * ad])?;
-            let mut o = s.observation;
-            add_observation_noise(&mut o, recipe.variant.observation_noise, &mut noise);
+            let o = recorder.record(s.observation);
             let same = o == e.observations[(t + 1) * od..(t + 2) * od]
                 && s.reward as f32 == e.rewards[t]
                 && s.cost as f32 == e.costs[t]

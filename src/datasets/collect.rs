@@ -37,34 +37,45 @@ pub fn candidate_seed(recipe_seed: u64, split: Split, c: u64) -> u64 {
     splitmix64(recipe_seed ^ splitmix64((stream << 40) ^ c))
 }
 
-/// The dynamics scale of the episode with this seed (its own generator, so `verify` can
-/// regenerate it); None when the variant does not perturb the dynamics.
-pub fn dynamics_scale(variant: &Variant, seed: u64) -> Option<DynamicsScale> {
-    if !variant.perturbs_dynamics() {
-        return None;
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(5);
-    let mut draw = |r: Option<[f64; 2]>| r.map_or(1.0, |[lo, hi]| if hi > lo { rng.random_range(lo..hi) } else { lo });
-    Some(DynamicsScale {
-        mass: draw(variant.mass_scale),
-        friction: draw(variant.friction_scale),
-        gain: draw(variant.gain_scale),
-    })
+/// The per-episode side of a stochastic variant: dynamics factors for the episode, and noise
+/// on every recorded observation, both from generators seeded by the episode's seed so that
+/// collection and `dataset verify` produce the same episode.
+pub struct EpisodeVariant {
+    observation_noise: f64,
+    noise: ChaCha8Rng,
 }
 
-/// Observation noise comes from its own generator, so `dataset verify` can regenerate it.
-pub fn observation_noise_rng(seed: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(3);
-    rng
-}
-
-pub fn add_observation_noise(obs: &mut [f32], std: f64, rng: &mut ChaCha8Rng) {
-    if std > 0.0 {
-        for v in obs.iter_mut() {
-            *v += (std * standard_normal(rng)) as f32;
+impl EpisodeVariant {
+    /// Applies the episode's dynamics factors to `env`, resets it with `seed` and returns the
+    /// variant together with the first recorded observation.
+    pub fn reset(env: &mut dyn Env, variant: &Variant, seed: u64) -> Result<(Self, Vec<f32>)> {
+        if variant.perturbs_dynamics() {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(5);
+            let mut draw =
+                |r: Option<[f64; 2]>| r.map_or(1.0, |[lo, hi]| if hi > lo { rng.random_range(lo..hi) } else { lo });
+            let scale = DynamicsScale {
+                mass: draw(variant.mass_scale),
+                friction: draw(variant.friction_scale),
+                gain: draw(variant.gain_scale),
+            };
+            env.set_dynamics_scale(scale)?;
         }
+        let mut noise = ChaCha8Rng::seed_from_u64(seed);
+        noise.set_stream(3);
+        let mut me = Self { observation_noise: variant.observation_noise, noise };
+        let recorded = me.record(env.reset(Some(seed)));
+        Ok((me, recorded))
+    }
+
+    /// The observation as recorded: with the variant's noise added.
+    pub fn record(&mut self, mut obs: Vec<f32>) -> Vec<f32> {
+        if self.observation_noise > 0.0 {
+            for v in obs.iter_mut() {
+                *v += (self.observation_noise * standard_normal(&mut self.noise)) as f32;
+            }
+        }
+        obs
     }
 }
 
@@ -89,11 +100,7 @@ fn run_candidate(
     let spec = &spec.unwrap_or(&policies[policies.len() - 1]).0;
     let mut policy = spec.build(env)?;
     let space: BoxSpace = env.action_space().clone();
-    let mut obs_rng = observation_noise_rng(seed);
-    if let Some(scale) = dynamics_scale(variant, seed) {
-        env.set_dynamics_scale(scale)?;
-    }
-    let mut obs = env.reset(Some(seed));
+    let (mut recorder, mut recorded) = EpisodeVariant::reset(env, variant, seed)?;
     policy.reset(seed);
     let mut e = Episode {
         index: 0,
@@ -101,15 +108,13 @@ fn run_candidate(
         candidate,
         seed,
         policy: spec.to_string(),
-        observations: Vec::with_capacity(1001 * obs.len()),
+        observations: Vec::with_capacity(1001 * recorded.len()),
         actions: Vec::new(),
         rewards: Vec::new(),
         costs: Vec::new(),
         terminals: Vec::new(),
         timeouts: Vec::new(),
     };
-    let mut recorded = obs.clone();
-    add_observation_noise(&mut recorded, variant.observation_noise, &mut obs_rng);
     e.observations.extend_from_slice(&recorded);
     loop {
         let mut action = if epsilon > 0.0 && rng.random::<f64>() < epsilon {
@@ -133,9 +138,7 @@ fn run_candidate(
         e.costs.push(s.cost as f32);
         e.terminals.push(s.terminated as u8);
         e.timeouts.push(s.truncated as u8);
-        obs = s.observation;
-        recorded.clone_from(&obs);
-        add_observation_noise(&mut recorded, variant.observation_noise, &mut obs_rng);
+        recorded = recorder.record(s.observation);
         e.observations.extend_from_slice(&recorded);
         if s.terminated || s.truncated {
             return Ok(e);
