@@ -156,6 +156,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         seed: 0,
         eval_return: None,
         eval_cost: None,
+        actor: Default::default(),
     };
     offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
     let (h2, loaded) = offsafe::nn::checkpoint::load(&dir).unwrap();

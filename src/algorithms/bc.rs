@@ -1,17 +1,20 @@
-//! Behaviour cloning: regress the policy's deterministic action tanh(μ(s)) onto the dataset's
-//! actions (mean squared error), as CORL's BC. Observations are standardized with the dataset's
-//! own statistics, stored in the checkpoint.
+//! Behaviour cloning and BC-Safe: regress the policy's deterministic action tanh(μ(s)) onto the
+//! dataset's actions (mean squared error), as CORL's and OSRL's BC (spec §3.1, §4.1).
+//! BC-Safe clones only the trajectories whose undiscounted episode cost is within the limit κ
+//! (OSRL's `safe` filter); it is retrained per κ.
 //!
-//!   L = mean ‖tanh(μ_θ(s)) − a‖²  over minibatches of (s, a) from the dataset
+//!   L = mean ‖tanh(μ_θ(s)) − a‖²  over minibatches of (s, a) from the kept transitions
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::{AdamConfig, ModuleOptimizer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::offline::{OfflineAlgorithm, OfflineData, descend, scalar};
 use crate::datasets::Flat;
-use crate::nn::{Normalizer, TanhGaussianActor, clip_global_norm, tensor2, train_device, values};
+use crate::nn::checkpoint::ActorKind;
+use crate::nn::{Actor, Normalizer, TanhGaussianActor, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -20,23 +23,22 @@ pub struct BcConfig {
     pub lr: f64,
     pub batch_size: usize,
     pub max_grad_norm: Option<f32>,
+    pub normalize_observations: bool,
 }
 
 impl Default for BcConfig {
     fn default() -> Self {
-        Self { hidden: vec![256, 256], lr: 3e-4, batch_size: 256, max_grad_norm: None }
+        Self { hidden: vec![256, 256], lr: 3e-4, batch_size: 256, max_grad_norm: None, normalize_observations: true }
     }
 }
 
 pub struct Bc {
     pub cfg: BcConfig,
     pub actor: TanhGaussianActor,
-    pub normalizer: Normalizer,
-    opt: burn::optim::ModuleOptimizer,
+    opt: ModuleOptimizer,
     rng: ChaCha8Rng,
-    obs: Vec<f32>,
-    obs_dim: usize,
-    act_dim: usize,
+    /// The transitions cloned (all, or those of the safe trajectories).
+    keep: Vec<usize>,
 }
 
 /// The dataset's per-dimension mean and variance as a normalizer.
@@ -54,52 +56,53 @@ pub fn dataset_normalizer(flat: &Flat) -> Normalizer {
     norm
 }
 
+/// Transition indices of the episodes whose total cost is at most `limit` (BC-Safe's filter).
+pub fn safe_transitions(data: &OfflineData, limit: f64) -> Vec<usize> {
+    let mut ends = data.episode_starts.iter().skip(1).copied().chain(std::iter::once(data.len()));
+    let mut keep = Vec::new();
+    for &s in &data.episode_starts {
+        let e = ends.next().unwrap_or(data.len());
+        let cost: f64 = data.costs[s..e].iter().map(|&c| c as f64).sum();
+        if cost <= limit {
+            keep.extend(s..e);
+        }
+    }
+    keep
+}
+
 impl Bc {
-    pub fn new(flat: &Flat, cfg: BcConfig, seed: u64) -> Self {
+    /// `keep`: the transitions to clone (None: all of them); the caller makes sure it is not
+    /// empty (a BC-Safe run with no trajectory within κ is an error it reports).
+    pub fn new(data: &OfflineData, cfg: BcConfig, seed: u64, keep: Option<Vec<usize>>) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let device = train_device();
-        let (od, ad) = (flat.observation_dim, flat.action_dim);
-        let actor = TanhGaussianActor::new(od, ad, &cfg.hidden, &mut rng, &device);
-        let normalizer = dataset_normalizer(flat);
-        // Normalize once; minibatches then only gather rows.
-        let mut obs = Vec::with_capacity(flat.observations.len());
-        for row in flat.observations.chunks(od) {
-            normalizer.apply(row, &mut obs);
-        }
-        Self {
-            opt: AdamConfig::new().with_epsilon(1e-8).init(),
-            cfg,
-            actor,
-            normalizer,
-            rng,
-            obs,
-            obs_dim: od,
-            act_dim: ad,
-        }
+        let actor =
+            TanhGaussianActor::new(data.observation_dim, data.action_dim, &cfg.hidden, &mut rng, &train_device());
+        let keep = keep.unwrap_or_else(|| (0..data.len()).collect());
+        Self { opt: AdamConfig::new().with_epsilon(1e-8).init(), cfg, actor, rng, keep }
     }
 
-    /// One gradient step; returns the loss.
-    pub fn update(&mut self, flat: &Flat) -> f64 {
-        let (od, ad, b) = (self.obs_dim, self.act_dim, self.cfg.batch_size);
+    pub fn kept(&self) -> usize {
+        self.keep.len()
+    }
+}
+
+impl OfflineAlgorithm for Bc {
+    fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
         let device = train_device();
-        let (mut o, mut a) = (Vec::with_capacity(b * od), Vec::with_capacity(b * ad));
-        for _ in 0..b {
-            let i = self.rng.random_range(0..flat.len());
-            o.extend_from_slice(&self.obs[i * od..(i + 1) * od]);
-            a.extend_from_slice(&flat.actions[i * ad..(i + 1) * ad]);
-        }
-        let pred = self.actor.mean_action(tensor2(o, b, od, &device));
-        let loss = (pred - tensor2(a, b, ad, &device)).powi_scalar(2).sum_dim(1).mean();
-        let value = values(loss.clone())[0] as f64;
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.actor);
-        if let Some(c) = self.cfg.max_grad_norm {
-            clip_global_norm(&mut grads, &self.actor.param_ids(), c);
-        }
-        self.actor = self.opt.step(self.cfg.lr, self.actor.clone(), grads);
-        value
+        let idx: Vec<usize> =
+            (0..self.cfg.batch_size).map(|_| self.keep[self.rng.random_range(0..self.keep.len())]).collect();
+        let pred = self.actor.mean_action(data.observations_at(&idx, &device));
+        let loss = (pred - data.actions_at(&idx, &device)).powi_scalar(2).sum_dim(1).mean();
+        let value = scalar(loss.clone());
+        self.actor = descend(&mut self.opt, self.cfg.lr, self.actor.clone(), loss, self.cfg.max_grad_norm);
+        vec![("loss", value)]
     }
 
-    pub fn policy(&self) -> TanhGaussianActor {
-        self.actor.valid()
+    fn actor(&self) -> Actor {
+        Actor::Gaussian(self.actor.valid())
+    }
+
+    fn actor_layout(&self) -> (Vec<usize>, ActorKind) {
+        (self.cfg.hidden.clone(), ActorKind::TanhGaussian)
     }
 }

@@ -1,9 +1,20 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
-//! the dataset zoo).
+//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL. Offline safe RL: BC-Safe (in
+//! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
 pub mod bc;
+pub mod bcq_lag;
+pub mod c_crr;
+pub mod coptidice;
+pub mod cpq;
+pub mod cpql;
+pub mod cql;
+pub mod iql;
+pub mod offline;
 pub mod replay;
 pub mod sac;
+pub mod td3_bc;
+pub mod voce;
 
 /// Adam for a handful of host-side scalars (SAC's temperature), so they need no tensors.
 #[derive(Clone, Debug)]

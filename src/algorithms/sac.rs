@@ -236,7 +236,7 @@ impl Sac {
         stats.critic_loss = values(loss.clone())[0] as f64;
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.critic);
         if let Some(c) = self.cfg.max_grad_norm {
-            clip_global_norm(&mut grads, &self.critic.param_ids(), c);
+            clip_global_norm(&mut grads, &self.critic, c);
         }
         self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
 
@@ -252,7 +252,7 @@ impl Sac {
             stats.cost_critic_loss = values(loss.clone())[0] as f64;
             let mut grads = GradientsParams::from_grads(loss.backward(), &cc);
             if let Some(c) = self.cfg.max_grad_norm {
-                clip_global_norm(&mut grads, &cc.param_ids(), c);
+                clip_global_norm(&mut grads, &cc, c);
             }
             self.cost_critic = Some(self.cost_opt.step(self.cfg.critic_lr, cc, grads));
         }
@@ -269,7 +269,7 @@ impl Sac {
         let logp_host = values(logp.detach());
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.actor);
         if let Some(c) = self.cfg.max_grad_norm {
-            clip_global_norm(&mut grads, &self.actor.param_ids(), c);
+            clip_global_norm(&mut grads, &self.actor, c);
         }
         self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
 
@@ -507,6 +507,7 @@ fn save(
         seed,
         eval_return: Some(er),
         eval_cost: Some(ec),
+        actor: Default::default(),
     };
     checkpoint::save(&dir, &header, &agent.actor.valid())
 }

@@ -114,15 +114,8 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             &rand_eps.iter().map(|e| e.cost).collect::<Vec<_>>(),
         ));
         for algo in &suite.algorithms {
-            let algo_enum = match algo.as_str() {
-                "bc" => OfflineAlgo::Bc,
-                other => {
-                    return Err(Error::Invalid(format!(
-                        "suite {}: unknown algorithm `{other}`; available: bc",
-                        suite.name
-                    )));
-                }
-            };
+            let algo_enum =
+                OfflineAlgo::parse(algo).map_err(|e| Error::Invalid(format!("suite {}: {e}", suite.name)))?;
             let (mut rets, mut costs) = (Vec::new(), Vec::new());
             for &seed in &suite.seeds {
                 let out = a.out.join("runs").join(format!("{algo}-{}-s{seed}", recipe.name));

@@ -2,7 +2,18 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 
-use crate::algorithms::bc::{Bc, BcConfig};
+use crate::algorithms::bc::{self, Bc, BcConfig};
+use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
+use crate::algorithms::c_crr::{CCrr, CCrrConfig};
+use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
+use crate::algorithms::cpq::{Cpq, CpqConfig};
+use crate::algorithms::cpql::{Cpql, CpqlConfig};
+use crate::algorithms::cql::{Cql, CqlConfig};
+use crate::algorithms::iql::{Iql, IqlConfig};
+use crate::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, episode_length};
+use crate::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
+use crate::algorithms::voce::{Voce, VoceConfig};
+use crate::datasets::Flat;
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{Dataset, Split};
 use crate::envs::Registry;
@@ -14,9 +25,37 @@ use crate::policies::PolicySpec;
 use crate::policies::checkpoint::CheckpointPolicy;
 use crate::rollout::{EpisodeStats, Timing, mean_std, rollout_with, run_episode};
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 pub enum OfflineAlgo {
     Bc,
+    BcSafe,
+    Td3Bc,
+    Cql,
+    Cpql,
+    Iql,
+    BcqLag,
+    Cpq,
+    Coptidice,
+    CCrr,
+    Voce,
+}
+
+impl OfflineAlgo {
+    pub fn name(self) -> String {
+        self.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default()
+    }
+
+    /// Safe algorithms optimize under an episode cost limit.
+    pub fn is_safe(self) -> bool {
+        matches!(self, Self::BcSafe | Self::BcqLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce)
+    }
+
+    pub fn parse(name: &str) -> Result<Self> {
+        <Self as ValueEnum>::from_str(name, true).map_err(|_| {
+            let all: Vec<String> = Self::value_variants().iter().map(|v| v.name()).collect();
+            Error::Invalid(format!("unknown algorithm `{name}`; available: {}", all.join(", ")))
+        })
+    }
 }
 
 #[derive(Args, Debug)]
@@ -52,7 +91,108 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-/// Trains an offline algorithm and returns the final evaluation (return, cost).
+/// The algorithm named by `algo` with its hyperparameters (TOML file or defaults) on `flat`;
+/// also the dataset as the algorithm sees it and the configuration actually used (as TOML).
+pub fn build(
+    algo: OfflineAlgo,
+    config: &Option<PathBuf>,
+    flat: &Flat,
+    seed: u64,
+    steps: u64,
+    cost_limit: Option<f64>,
+) -> Result<(Box<dyn OfflineAlgorithm>, OfflineData, String)> {
+    fn used<T: serde::Serialize>(cfg: &T) -> String {
+        toml::to_string(cfg).unwrap_or_default()
+    }
+    let kappa = || {
+        cost_limit.ok_or_else(|| {
+            Error::Invalid(format!(
+                "{} is a safe algorithm: give --cost-limit (or train on a dataset whose recipe has a [safety] cost limit)",
+                algo.name()
+            ))
+        })
+    };
+    Ok(match algo {
+        OfflineAlgo::Bc | OfflineAlgo::BcSafe => {
+            let cfg: BcConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let keep = if algo == OfflineAlgo::BcSafe {
+                let k = kappa()?;
+                let keep = bc::safe_transitions(&data, k);
+                if keep.is_empty() {
+                    return Err(Error::Invalid(format!("bc-safe: no trajectory in the dataset has cost ≤ κ = {k}")));
+                }
+                Some(keep)
+            } else {
+                None
+            };
+            let t = used(&cfg);
+            (Box::new(Bc::new(&data, cfg, seed, keep)), data, t)
+        }
+        OfflineAlgo::Td3Bc => {
+            let cfg: Td3BcConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let t = used(&cfg);
+            (Box::new(Td3Bc::new(&data, cfg, seed)), data, t)
+        }
+        OfflineAlgo::Cql => {
+            let cfg: CqlConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let t = used(&cfg);
+            (Box::new(Cql::new(&data, cfg, seed)), data, t)
+        }
+        OfflineAlgo::Cpql => {
+            let cfg: CpqlConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.cql.normalize_observations);
+            let t = used(&cfg);
+            (Box::new(Cpql::new(&data, cfg, seed)), data, t)
+        }
+        OfflineAlgo::Iql => {
+            let cfg: IqlConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let t = used(&cfg);
+            (Box::new(Iql::new(&data, cfg, seed, steps)), data, t)
+        }
+        OfflineAlgo::BcqLag => {
+            let cfg: BcqLagConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
+            let t = used(&cfg);
+            (Box::new(BcqLag::new(&data, cfg, seed, budget)), data, t)
+        }
+        OfflineAlgo::Cpq => {
+            let cfg: CpqConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
+            let t = used(&cfg);
+            (Box::new(Cpq::new(&data, cfg, seed, budget)), data, t)
+        }
+        OfflineAlgo::Coptidice => {
+            let cfg: CoptiDiceConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
+            let t = used(&cfg);
+            (Box::new(CoptiDice::new(&data, cfg, seed, budget)), data, t)
+        }
+        OfflineAlgo::CCrr => {
+            let cfg: CCrrConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
+            let t = used(&cfg);
+            (Box::new(CCrr::new(&data, cfg, seed, budget)), data, t)
+        }
+        OfflineAlgo::Voce => {
+            let cfg: VoceConfig = super::read_config(config)?;
+            let data = OfflineData::new(flat, cfg.normalize_observations);
+            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
+            let t = used(&cfg);
+            (Box::new(Voce::new(&data, cfg, seed, budget)), data, t)
+        }
+    })
+}
+
+/// Trains an offline algorithm and returns the final evaluation (return, cost). Writes
+/// `config.toml` (the hyperparameters used), `curve.csv`, and `best/` and `final/` checkpoints.
 pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     let d = Dataset::read(&a.dataset)?;
     let recipe = Recipe::parse("the dataset's recipe", d.metadata.get("recipe").map(String::as_str).unwrap_or(""))?;
@@ -63,49 +203,67 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     if flat.is_empty() {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
-    let cfg: BcConfig = super::read_config(&a.run.config)?;
-    let mut bc = match a.algo {
-        OfflineAlgo::Bc => Bc::new(&flat, cfg.clone(), a.run.seed),
-    };
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-    let header = |steps: u64, er: f64, ec: f64, normalizer| PolicyHeader {
+    let (mut algo, data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
+    crate::datasets::write_atomic(&a.run.out.join("config.toml"), used.as_bytes())?;
+    let (hidden, kind) = algo.actor_layout();
+    let refs = ReferenceScores::embedded()?;
+    let header = |steps: u64, er: f64, ec: f64| PolicyHeader {
         format: checkpoint::FORMAT.into(),
-        algo: "bc".into(),
+        algo: a.algo.name(),
         env: env_id.clone(),
         options,
         observation_dim: flat.observation_dim,
         action_dim: flat.action_dim,
-        hidden: cfg.hidden.clone(),
-        normalizer,
+        hidden: hidden.clone(),
+        normalizer: data.normalizer.clone(),
         steps,
         seed: a.run.seed,
         eval_return: Some(er),
         eval_cost: Some(ec),
+        actor: kind.clone(),
     };
     let bar = indicatif::ProgressBar::new(a.run.steps);
-    let mut csv = String::from("step,loss,eval_return,eval_cost\n");
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} updates, {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut csv = String::new();
     let mut best: Option<f64> = None;
     let mut last = (f64::NAN, f64::NAN);
     for step in 1..=a.run.steps {
-        let loss = bc.update(&flat);
+        let metrics = algo.update(&data);
+        if let Some((name, _)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "{}: `{name}` became non-finite at update {step}; lower the learning rates or check the dataset",
+                a.algo.name()
+            )));
+        }
         if step % a.eval_every.max(1) == 0 || step == a.run.steps {
-            let mut policy = CheckpointPolicy::from_parts(header(step, 0.0, 0.0, bc.normalizer.clone()), bc.policy());
+            let mut policy = CheckpointPolicy::from_parts(header(step, 0.0, 0.0), algo.actor());
             let mut timing = Timing::default();
             let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
                 .map(|k| run_episode(env.as_mut(), &mut policy, k, 1_000_000 + a.run.seed + k as u64, &mut timing))
                 .collect::<Result<_>>()?;
             let (er, _) = mean_std(eps.iter().map(|e| e.ret));
             let (ec, _) = mean_std(eps.iter().map(|e| e.cost));
-            csv.push_str(&format!("{step},{loss},{er},{ec}\n"));
-            bar.set_message(format!("loss {loss:.4} eval return {er:.2} cost {ec:.1}"));
-            let h = header(step, er, ec, bc.normalizer.clone());
+            if csv.is_empty() {
+                let names: Vec<&str> = metrics.iter().map(|m| m.0).collect();
+                csv = format!("step,eval_return,eval_cost,normalized_return,{}\n", names.join(","));
+            }
+            let nr = refs.normalized_return(&env_id, er).map_or(String::new(), |v| format!("{v:.3}"));
+            let vals: Vec<String> = metrics.iter().map(|m| format!("{:.6}", m.1)).collect();
+            csv.push_str(&format!("{step},{er},{ec},{nr},{}\n", vals.join(",")));
+            bar.set_message(format!("eval return {er:.2} cost {ec:.1}"));
+            let h = header(step, er, ec);
             // Best: the highest return within the cost limit if there is one, else the highest return.
             let score = if cost_limit.is_some_and(|l| ec > l) { er - 1e9 } else { er };
+            let actor = algo.actor();
             if best.is_none_or(|b| score > b) {
                 best = Some(score);
-                checkpoint::save(&a.run.out.join("best"), &h, &bc.policy())?;
+                checkpoint::save_actor(&a.run.out.join("best"), &h, &actor)?;
             }
-            checkpoint::save(&a.run.out.join("final"), &h, &bc.policy())?;
+            checkpoint::save_actor(&a.run.out.join("final"), &h, &actor)?;
             crate::datasets::write_atomic(&a.run.out.join("curve.csv"), csv.as_bytes())?;
             last = (er, ec);
         }

@@ -6,7 +6,7 @@ use std::path::Path;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use serde::{Deserialize, Serialize};
 
-use super::{Normalizer, TanhGaussianActor, base_device};
+use super::{Actor, BcqActor, Normalizer, TanhGaussianActor, base_device};
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
 
@@ -28,11 +28,32 @@ pub struct PolicyHeader {
     /// Mean return and cost of the deterministic policy at save time, if evaluated.
     pub eval_return: Option<f64>,
     pub eval_cost: Option<f64>,
+    /// Which network `actor.safetensors` holds (default: a tanh-Gaussian actor).
+    #[serde(default)]
+    pub actor: ActorKind,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum ActorKind {
+    #[default]
+    TanhGaussian,
+    /// BCQ's decoder + perturbation (`hidden` is the perturbation network's).
+    Bcq { vae_hidden: Vec<usize>, phi: f32 },
 }
 
 pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Result<()> {
+    save_actor(dir, header, &Actor::Gaussian(actor.clone()))
+}
+
+pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()> {
     let mut store = SafetensorsStore::from_bytes(None);
-    actor.save_into(&mut store).map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
+    match (actor, &header.actor) {
+        (Actor::Gaussian(a), ActorKind::TanhGaussian) => a.save_into(&mut store),
+        (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => net.save_into(&mut store),
+        _ => return Err(Error::Invalid("the header's actor kind does not match the network".into())),
+    }
+    .map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
     let bytes = store.get_bytes().map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
     crate::datasets::write_atomic(&dir.join("actor.safetensors"), &bytes)?;
     let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
@@ -40,7 +61,7 @@ pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Res
     Ok(())
 }
 
-pub fn load(dir: &Path) -> Result<(PolicyHeader, TanhGaussianActor)> {
+pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
     let read = |name: &str| {
         let p = dir.join(name);
         std::fs::read(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })
@@ -57,11 +78,22 @@ pub fn load(dir: &Path) -> Result<(PolicyHeader, TanhGaussianActor)> {
     }
     let device = base_device();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-    let mut actor =
-        TanhGaussianActor::new(header.observation_dim, header.action_dim, &header.hidden, &mut rng, &device);
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
-    actor
-        .load_from(&mut store)
-        .map_err(|e| Error::Invalid(format!("{}: cannot load the actor ({e})", dir.display())))?;
+    let bad = |e: burn::store::SafetensorsStoreError| {
+        Error::Invalid(format!("{}: cannot load the actor ({e})", dir.display()))
+    };
+    let (od, ad) = (header.observation_dim, header.action_dim);
+    let actor = match &header.actor {
+        ActorKind::TanhGaussian => {
+            let mut a = TanhGaussianActor::new(od, ad, &header.hidden, &mut rng, &device);
+            a.load_from(&mut store).map_err(bad)?;
+            Actor::Gaussian(a)
+        }
+        ActorKind::Bcq { vae_hidden, phi } => {
+            let mut net = BcqActor::new(od, ad, vae_hidden, &header.hidden, &mut rng, &device);
+            net.load_from(&mut store).map_err(bad)?;
+            Actor::Bcq { net, phi: *phi }
+        }
+    };
     Ok((header, actor))
 }

@@ -107,6 +107,20 @@ impl Mlp {
         self.layers.iter().flat_map(|l| l.param_ids()).collect()
     }
 
+    /// Multiplies the output layer's weights by `k` (CQL's small last-layer init keeps initial
+    /// Q-values and actions near zero) and zeroes its bias.
+    pub fn scale_last(mut self, k: f32) -> Mlp {
+        if let Some(last) = self.layers.pop() {
+            // Fresh leaf parameters: a mapped parameter would carry the scaling op on the tape.
+            let w = last.weight.val();
+            let device = w.device();
+            let weight = Param::from_tensor(Tensor::from_data((w * k).into_data(), &device));
+            let bias = Param::from_tensor(Tensor::zeros(last.bias.val().dims(), &device));
+            self.layers.push(Dense { weight, bias });
+        }
+        self
+    }
+
     /// Polyak averaging: θ ← (1 − τ)·θ + τ·θ_online.
     pub fn soft_update(self, online: &Mlp, tau: f32) -> Mlp {
         Mlp { layers: self.layers.into_iter().zip(&online.layers).map(|(t, o)| t.blend(o, tau)).collect() }
@@ -133,9 +147,25 @@ impl QEnsemble {
 
     /// The elementwise minimum over members.
     pub fn min(&self, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
-        let mut qs = self.forward(obs, act).into_iter();
-        let first = qs.next().expect("at least one member");
-        qs.fold(first, |m, q| m.min_pair(q))
+        min_of(self.forward(obs, act))
+    }
+
+    /// State-value members (built with `act = 0`): one [batch, 1] tensor each.
+    pub fn forward_state(&self, obs: Tensor<2>) -> Vec<Tensor<2>> {
+        self.nets.iter().map(|n| n.forward(obs.clone())).collect()
+    }
+
+    /// The elementwise minimum of the state-value members.
+    pub fn min_state(&self, obs: Tensor<2>) -> Tensor<2> {
+        min_of(self.forward_state(obs))
+    }
+
+    /// OSRL's double ensemble read as two lists (first half, second half): the minimum within
+    /// each list.
+    pub fn double_min(&self, obs: Tensor<2>, act: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let mut qs = self.forward(obs, act);
+        let second = qs.split_off(qs.len() / 2);
+        (min_of(qs), min_of(second))
     }
 
     pub fn param_ids(&self) -> Vec<ParamId> {
@@ -144,6 +174,56 @@ impl QEnsemble {
 
     pub fn soft_update(self, online: &QEnsemble, tau: f32) -> QEnsemble {
         QEnsemble { nets: self.nets.into_iter().zip(&online.nets).map(|(t, o)| t.soft_update(o, tau)).collect() }
+    }
+}
+
+/// The elementwise minimum of same-shaped tensors.
+pub fn min_of(ts: Vec<Tensor<2>>) -> Tensor<2> {
+    let mut it = ts.into_iter();
+    let first = it.next().expect("at least one tensor");
+    it.fold(first, |m, q| m.min_pair(q))
+}
+
+/// A conditional VAE over actions (BCQ, CPQ): the encoder maps (s, a) to a Gaussian over a
+/// latent of 2·dim(A) (log σ clamped to [−4, 15]); the decoder maps (s, z) to tanh(·).
+#[derive(Module, Debug)]
+pub struct Vae {
+    pub encoder: Mlp,
+    pub decoder: Mlp,
+    pub latent_dim: usize,
+}
+
+impl Vae {
+    pub fn new(obs: usize, act: usize, hidden: &[usize], rng: &mut impl Rng, device: &Device) -> Self {
+        let latent = 2 * act;
+        let enc: Vec<usize> = std::iter::once(obs + act).chain(hidden.iter().copied()).chain([2 * latent]).collect();
+        let dec: Vec<usize> = std::iter::once(obs + latent).chain(hidden.iter().copied()).chain([act]).collect();
+        Self { encoder: Mlp::new(&enc, rng, device), decoder: Mlp::new(&dec, rng, device), latent_dim: latent }
+    }
+
+    pub fn encode(&self, obs: Tensor<2>, act: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let out = self.encoder.forward(Tensor::cat(vec![obs, act], 1));
+        let l = self.latent_dim;
+        (out.clone().narrow(1, 0, l), out.narrow(1, l, l).clamp(-4.0, 15.0))
+    }
+
+    pub fn decode(&self, obs: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
+        self.decoder.forward(Tensor::cat(vec![obs, z], 1)).tanh()
+    }
+
+    /// KL(q(z|s, a) ‖ N(0, I)) per row, summed over latent dimensions: [B, 1].
+    pub fn kl(mean: Tensor<2>, log_std: Tensor<2>) -> Tensor<2> {
+        ((log_std.clone() * 2.0).exp() + mean.powi_scalar(2) - 1.0 - log_std * 2.0).sum_dim(1) * 0.5
+    }
+
+    /// Reconstruction MSE + β·KL (the KL averaged over batch and latent dimensions, as OSRL);
+    /// `noise` is ε ~ N(0, I) of shape [B, latent].
+    pub fn loss(&self, obs: Tensor<2>, act: Tensor<2>, noise: Tensor<2>, beta: f32) -> Tensor<1> {
+        let (mean, log_std) = self.encode(obs.clone(), act.clone());
+        let z = mean.clone() + log_std.clone().exp() * noise;
+        let recon = self.decode(obs, z);
+        let kl = Self::kl(mean, log_std).mean() / self.latent_dim as f32;
+        (recon - act).powi_scalar(2).mean() + kl * beta
     }
 }
 
@@ -192,32 +272,142 @@ impl TanhGaussianActor {
         self.mean_log_std(obs).0.tanh()
     }
 
+    /// log π(a|s) of given actions (dataset actions, for weighted behaviour cloning): the
+    /// pre-squash value u = atanh(a), with a clipped into (−1, 1), under N(μ, σ), with the same
+    /// tanh correction as [`Self::sample`].
+    pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
+        let (mean, log_std) = self.mean_log_std(obs);
+        let a = action.clamp(-0.999_999, 0.999_999);
+        let u = ((a.clone() + 1.0) / (a.neg() + 1.0)).log() * 0.5;
+        let z = (u.clone() - mean) / log_std.clone().exp();
+        let gaussian = (z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln()).sum_dim(1);
+        let correction = ((u.clone() * -1.0 + std::f32::consts::LN_2) - softplus(u * -2.0)).sum_dim(1) * 2.0;
+        gaussian - correction
+    }
+
     pub fn param_ids(&self) -> Vec<ParamId> {
         self.net.param_ids()
     }
+
+    pub fn soft_update(self, online: &TanhGaussianActor, tau: f32) -> TanhGaussianActor {
+        TanhGaussianActor { net: self.net.soft_update(&online.net, tau), action_dim: self.action_dim }
+    }
+
+    pub fn scale_last(self, k: f32) -> TanhGaussianActor {
+        TanhGaussianActor { net: self.net.scale_last(k), action_dim: self.action_dim }
+    }
 }
 
-/// Rescales all gradients of `ids` so their global L2 norm is at most `max_norm` (PyTorch's
-/// `clip_grad_norm_`; burn's own clipping is per tensor). Returns the norm before clipping.
-pub fn clip_global_norm(grads: &mut GradientsParams, ids: &[ParamId], max_norm: f32) -> f32 {
-    let mut total = 0.0f32;
-    for &id in ids {
-        if let Some(g) = grads.get::<2>(id) {
-            total += values(g.powi_scalar(2).sum())[0];
-        } else if let Some(g) = grads.get::<1>(id) {
-            total += values(g.powi_scalar(2).sum())[0];
+/// BCQ's acting networks: a conditional-VAE decoder proposes an action from the state and a
+/// latent z, and a perturbation network nudges it by at most φ per dimension:
+///   a = clip(ã + φ·tanh(ξ(s, ã)), −1, 1),  ã = tanh(Dec(s, z)).
+#[derive(Module, Debug)]
+pub struct BcqActor {
+    pub decoder: Mlp,
+    pub perturbation: Mlp,
+    pub action_dim: usize,
+    pub latent_dim: usize,
+}
+
+impl BcqActor {
+    pub fn new(
+        obs: usize,
+        act: usize,
+        vae_hidden: &[usize],
+        hidden: &[usize],
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Self {
+        let latent = 2 * act;
+        let dec: Vec<usize> = std::iter::once(obs + latent).chain(vae_hidden.iter().copied()).chain([act]).collect();
+        let per: Vec<usize> = std::iter::once(obs + act).chain(hidden.iter().copied()).chain([act]).collect();
+        Self {
+            decoder: Mlp::new(&dec, rng, device),
+            perturbation: Mlp::new(&per, rng, device),
+            action_dim: act,
+            latent_dim: latent,
         }
     }
-    let norm = total.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        let scale = max_norm / (norm + 1e-6);
-        for &id in ids {
-            if let Some(g) = grads.remove::<2>(id) {
-                grads.register(id, g * scale);
-            } else if let Some(g) = grads.remove::<1>(id) {
-                grads.register(id, g * scale);
+
+    pub fn decode(&self, obs: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
+        self.decoder.forward(Tensor::cat(vec![obs, z], 1)).tanh()
+    }
+
+    pub fn perturb(&self, obs: Tensor<2>, action: Tensor<2>, phi: f32) -> Tensor<2> {
+        let delta = self.perturbation.forward(Tensor::cat(vec![obs, action.clone()], 1)).tanh() * phi;
+        (action + delta).clamp(-1.0, 1.0)
+    }
+
+    /// The deterministic action: the decoder at z = 0 (the prior's mode), then perturbed.
+    pub fn mean_action(&self, obs: Tensor<2>, phi: f32) -> Tensor<2> {
+        let [rows, _] = obs.dims();
+        let z = Tensor::zeros([rows, self.latent_dim], &obs.device());
+        let a = self.decode(obs.clone(), z);
+        self.perturb(obs, a, phi)
+    }
+}
+
+/// A policy network as stored in a checkpoint.
+#[derive(Debug, Clone)]
+pub enum Actor {
+    Gaussian(TanhGaussianActor),
+    Bcq { net: BcqActor, phi: f32 },
+}
+
+impl Actor {
+    pub fn mean_action(&self, obs: Tensor<2>) -> Tensor<2> {
+        match self {
+            Actor::Gaussian(a) => a.mean_action(obs),
+            Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
+        }
+    }
+
+    /// A stochastic action (BCQ acts deterministically: its randomness is the VAE's latent).
+    pub fn sample(&self, obs: Tensor<2>, noise: Tensor<2>) -> Tensor<2> {
+        match self {
+            Actor::Gaussian(a) => a.sample(obs, noise).0,
+            Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
+        }
+    }
+}
+
+impl From<TanhGaussianActor> for Actor {
+    fn from(a: TanhGaussianActor) -> Self {
+        Actor::Gaussian(a)
+    }
+}
+
+/// Rescales the gradients of `module`'s parameters so their global L2 norm is at most
+/// `max_norm` (PyTorch's `clip_grad_norm_`; burn's own clipping is per tensor). Returns the norm
+/// before clipping. Parameters are visited with their rank, so weights and biases both count.
+pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_norm: f32) -> f32 {
+    struct SquaredNorm<'a> {
+        grads: &'a GradientsParams,
+        total: f32,
+    }
+    impl burn::module::ModuleVisitor for SquaredNorm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                self.total += values(g.powi_scalar(2).sum())[0];
             }
         }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        scale: f32,
+    }
+    impl burn::module::ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, g * self.scale);
+            }
+        }
+    }
+    let mut norm = SquaredNorm { grads, total: 0.0 };
+    module.visit(&mut norm);
+    let norm = norm.total.sqrt();
+    if norm > max_norm && norm.is_finite() {
+        module.visit(&mut Scale { grads, scale: max_norm / (norm + 1e-6) });
     }
     norm
 }

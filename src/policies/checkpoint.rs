@@ -11,11 +11,11 @@ use super::Policy;
 use crate::envs::Env;
 use crate::error::{Error, Result};
 use crate::nn::checkpoint::{self, PolicyHeader};
-use crate::nn::{TanhGaussianActor, base_device, tensor2, values};
+use crate::nn::{Actor, base_device, tensor2, values};
 
 pub struct CheckpointPolicy {
     pub header: PolicyHeader,
-    actor: TanhGaussianActor,
+    actor: Actor,
     buf: Vec<f32>,
     pub sample_probability: f64,
     rng: ChaCha8Rng,
@@ -25,7 +25,8 @@ pub struct CheckpointPolicy {
 }
 
 impl CheckpointPolicy {
-    pub fn from_parts(header: PolicyHeader, actor: TanhGaussianActor) -> Self {
+    pub fn from_parts(header: PolicyHeader, actor: impl Into<Actor>) -> Self {
+        let actor = actor.into();
         Self { header, actor, buf: Vec::new(), sample_probability: 0.0, rng: ChaCha8Rng::seed_from_u64(0), skip: 0 }
     }
 
@@ -73,7 +74,7 @@ impl Policy for CheckpointPolicy {
             let ad = self.header.action_dim;
             let eps: Vec<f32> =
                 (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
-            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)).0)
+            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)))
         } else {
             values(self.actor.mean_action(o))
         }

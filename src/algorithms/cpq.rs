@@ -1,0 +1,221 @@
+//! Constraints Penalized Q-learning (Xu et al. 2022; OSRL `cpq.py`, spec §4.4): the cost critic
+//! is pushed up on out-of-distribution actions (flagged by a VAE's latent KL), and both the
+//! reward backup and the actor ignore the value of actions whose cost estimate exceeds ĉ.
+//!
+//! Per update (batch B, N = 10 policy actions per state):
+//!   VAE on (s, a), β = 0.5
+//!   y   = r + γ(1 − d)·1[Q̄_c(s', a') ≤ ĉ]·Q̄(s', a'),  a' ~ π(·|s')
+//!   y_c = c + γ(1 − d)·Q̄_c(s', a')
+//!   OOD: a_k ~ π(·|s); flag KL(q(z|s, a_k)) ≥ its 0.75-quantile over the batch;
+//!        q_ood = mean_k 1[OOD]·Q_c(s, a_k);   L_Qc = mean (Q_c − y_c)² − α·(q_ood − ĉ_ood)
+//!        log α ← clip(log α + η_α·α·(ĉ_ood − q_ood), −5, 5),  ĉ_ood = 1.5·ĉ
+//!   L_π = −mean 1[Q_c(s, ã) ≤ ĉ]·Q(s, ã),  ã ~ π(·|s) reparameterized
+//! Chosen (spec quirk fixed): q_ood comes from the online cost critic with its gradient, so the
+//! push-up acts; `faithful_osrl = true` takes it from the target critic without gradient, as OSRL.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, ModuleOptimizer};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, mse, normal, repeat_rows, scalar};
+use crate::nn::checkpoint::ActorKind;
+use crate::nn::{Actor, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CpqConfig {
+    pub hidden: Vec<usize>,
+    pub vae_hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub vae_lr: f64,
+    pub alpha_lr: f64,
+    pub gamma: f64,
+    pub tau: f64,
+    pub batch_size: usize,
+    pub sample_action_num: usize,
+    /// ĉ_ood = qc_scalar·ĉ.
+    pub qc_scalar: f64,
+    pub ood_quantile: f64,
+    pub beta_kl: f32,
+    pub faithful_osrl: bool,
+    pub reward_scale: f32,
+    pub cost_scale: f32,
+    pub done_on_timeout: bool,
+    pub normalize_observations: bool,
+}
+
+impl Default for CpqConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            vae_hidden: vec![400, 400],
+            actor_lr: 1e-4,
+            critic_lr: 1e-3,
+            vae_lr: 1e-3,
+            alpha_lr: 1e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 512,
+            sample_action_num: 10,
+            qc_scalar: 1.5,
+            ood_quantile: 0.75,
+            beta_kl: 0.5,
+            faithful_osrl: false,
+            reward_scale: 0.1,
+            cost_scale: 1.0,
+            done_on_timeout: false,
+            normalize_observations: false,
+        }
+    }
+}
+
+pub struct Cpq {
+    pub cfg: CpqConfig,
+    pub budget: Budget,
+    actor: TanhGaussianActor,
+    vae: Vae,
+    critic: QEnsemble,
+    critic_target: QEnsemble,
+    cost_critic: QEnsemble,
+    cost_target: QEnsemble,
+    actor_opt: ModuleOptimizer,
+    vae_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    cost_opt: ModuleOptimizer,
+    pub log_alpha: f64,
+    rng: ChaCha8Rng,
+}
+
+/// The value at quantile `q` of `v` (nearest rank on the sorted values).
+pub fn quantile(v: &[f32], q: f64) -> f32 {
+    let mut s = v.to_vec();
+    s.sort_by(f32::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+impl Cpq {
+    pub fn new(data: &OfflineData, cfg: CpqConfig, seed: u64, budget: Budget) -> Self {
+        let device = train_device();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (od, ad) = (data.observation_dim, data.action_dim);
+        let actor = TanhGaussianActor::new(od, ad, &cfg.hidden, &mut rng, &device);
+        let vae = Vae::new(od, ad, &cfg.vae_hidden, &mut rng, &device);
+        let critic = QEnsemble::new(2, od, ad, &cfg.hidden, &mut rng, &device);
+        let cost_critic = QEnsemble::new(2, od, ad, &cfg.hidden, &mut rng, &device);
+        let adam = || AdamConfig::new().with_epsilon(1e-8).init();
+        Self {
+            critic_target: critic.valid(),
+            cost_target: cost_critic.valid(),
+            actor,
+            vae,
+            critic,
+            cost_critic,
+            actor_opt: adam(),
+            vae_opt: adam(),
+            critic_opt: adam(),
+            cost_opt: adam(),
+            log_alpha: 0.0,
+            rng,
+            budget,
+            cfg,
+        }
+    }
+}
+
+impl OfflineAlgorithm for Cpq {
+    fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
+        let (base, device) = (base_device(), train_device());
+        let idx = data.sample(&mut self.rng, self.cfg.batch_size);
+        let (bsz, ad, n) = (idx.len(), data.action_dim, self.cfg.sample_action_num.max(1));
+        let (rs, cs, dt) = (self.cfg.reward_scale, self.cfg.cost_scale, self.cfg.done_on_timeout);
+        let thr = self.budget.threshold as f32;
+        let b = data.batch(&idx, rs, cs, dt, &device);
+
+        // VAE.
+        let noise = normal(&mut self.rng, bsz, 2 * ad, &device);
+        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
+        let vae_loss_value = scalar(vae_loss.clone());
+        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+
+        // Targets: unsafe successors contribute no future reward.
+        let tb = data.batch(&idx, rs, cs, dt, &base);
+        let actor_v = self.actor.valid();
+        let (a_next, _) = actor_v.sample(tb.next_obs.clone(), normal(&mut self.rng, bsz, ad, &base));
+        let qc_next = self.cost_target.min(tb.next_obs.clone(), a_next.clone());
+        let safe_next = qc_next.clone().lower_equal_elem(thr).float();
+        let q_next = self.critic_target.min(tb.next_obs, a_next);
+        let gamma = self.cfg.gamma as f32;
+        let y = tb.rewards + tb.not_done.clone() * safe_next * q_next * gamma;
+        let yc = tb.costs + tb.not_done * qc_next * gamma;
+        let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
+
+        let loss = self
+            .critic
+            .forward(b.obs.clone(), b.actions.clone())
+            .into_iter()
+            .map(|q| mse(q, y.clone()))
+            .reduce(|a, b| a + b)
+            .expect("twin");
+        let critic_loss = scalar(loss.clone());
+        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
+
+        // Cost critic with the OOD push-up.
+        let obs_base = data.observations_at(&idx, &base);
+        let obs_rep_base = repeat_rows(obs_base, n);
+        let (a_k, _) = actor_v.sample(obs_rep_base.clone(), normal(&mut self.rng, bsz * n, ad, &base));
+        let (mean, log_std) = self.vae.valid().encode(obs_rep_base.clone(), a_k.clone());
+        let kl = host(Vae::kl(mean, log_std));
+        let cut = quantile(&kl, self.cfg.ood_quantile);
+        let ood: Vec<f32> = kl.iter().map(|&k| if k >= cut { 1.0 } else { 0.0 }).collect();
+        let ood_base = tensor2(ood.clone(), bsz * n, 1, &base);
+        let c_ood = self.cfg.qc_scalar as f32 * thr;
+        let alpha = self.log_alpha.exp() as f32;
+        let qcs = self.cost_critic.forward(b.obs.clone(), b.actions.clone());
+        let mut loss = qcs.into_iter().map(|q| mse(q, yc.clone())).reduce(|a, b| a + b).expect("twin");
+        let q_ood_value = if self.cfg.faithful_osrl {
+            // No gradient: the term is a constant (OSRL's behaviour).
+            scalar((self.cost_target.min(obs_rep_base, a_k) * ood_base).mean())
+        } else {
+            let obs_rep = repeat_rows(b.obs.clone(), n);
+            let a_k = tensor2(host(a_k), bsz * n, ad, &device);
+            let q_ood = (self.cost_critic.min(obs_rep, a_k) * tensor2(ood, bsz * n, 1, &device)).mean();
+            let v = scalar(q_ood.clone());
+            loss = loss - (q_ood - c_ood) * alpha;
+            v
+        };
+        let cost_loss = scalar(loss.clone());
+        self.cost_critic = descend(&mut self.cost_opt, self.cfg.critic_lr, self.cost_critic.clone(), loss, None);
+        self.log_alpha =
+            (self.log_alpha + self.cfg.alpha_lr * alpha as f64 * (c_ood as f64 - q_ood_value)).clamp(-5.0, 5.0);
+
+        // Actor: maximize Q where the cost estimate is within ĉ.
+        let (a_new, _) = self.actor.sample(b.obs.clone(), normal(&mut self.rng, bsz, ad, &device));
+        let safe = self.cost_critic.min(b.obs.clone(), a_new.clone()).detach().lower_equal_elem(thr).float();
+        let actor_loss = (self.critic.min(b.obs, a_new) * safe).mean().neg();
+        let actor_loss_value = scalar(actor_loss.clone());
+        self.actor = descend(&mut self.actor_opt, self.cfg.actor_lr, self.actor.clone(), actor_loss, None);
+
+        let tau = self.cfg.tau as f32;
+        self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
+        self.cost_target = self.cost_target.clone().soft_update(&self.cost_critic.valid(), tau);
+        vec![
+            ("vae_loss", vae_loss_value),
+            ("critic_loss", critic_loss),
+            ("cost_critic_loss", cost_loss),
+            ("actor_loss", actor_loss_value),
+            ("q_ood", q_ood_value),
+            ("alpha", alpha as f64),
+        ]
+    }
+
+    fn actor(&self) -> Actor {
+        Actor::Gaussian(self.actor.valid())
+    }
+
+    fn actor_layout(&self) -> (Vec<usize>, ActorKind) {
+        (self.cfg.hidden.clone(), ActorKind::TanhGaussian)
+    }
+}

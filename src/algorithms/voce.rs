@@ -1,0 +1,501 @@
+//! VOCE — Variational Optimization with Conservative Estimation (Guan et al. 2023,
+//! `../shared/seeds/voce-paper.txt`; released code as in spec §4.7): CVPO's EM policy update run
+//! offline on conservative critics — a CQL lower bound on reward and a conservative estimate of
+//! cost.
+//!
+//! Per update (K states, N actions each from the old policy b = the target actor):
+//!   critics: y = r + γ(1 − d)·min Q̄(s', a'), a' ~ π(s');  L = Σ_j MSE + α_r·(Γ_j − gap)
+//!            with Γ_j CQL's log-sum-exp gap (α_r dual-tuned to the gap, as CQL-Lagrange);
+//!            cost: y_c = c + γ(1 − d)·min Q̄_c(s', a'); the released regularizer by default
+//!            (`cost_regularizer = "released"`), or a sign-consistent upper bound (`"upper_bound"`:
+//!            push Q_c up on sampled actions and down on data, fixed weight)
+//!   E-step:  Q_ik = min Q̄(s_i, a_ik), C_ik = min Q̄_c(s_i, a_ik);  minimize the convex dual
+//!            g(η, λ) = η·ε + λ·ĉ + 1/K Σ_i [m_i + η·log 1/N Σ_k exp((Q_ik − λ·C_ik − m_i)/η)]
+//!            over η, λ ∈ [1e-6, 1e5] (projected Newton with backtracking, warm-started: a
+//!            faithful substitute for SLSQP on this smooth 2-D problem);
+//!            q_ik = softmax_k((Q_ik − λ·C_ik)/η)
+//!   M-step:  `m_steps` gradient steps on
+//!            J = mean_ik q_ik·[log N(a_ik; μ_θ(s_i), Σ_b(s_i)) + log N(a_ik; μ_b(s_i), Σ_θ(s_i))]
+//!            (decoupled mean/covariance; global gradient norm clipped to 0.01)
+//!   Polyak updates of both critics and of the target actor.
+//! The policy is N(μ(s), L Lᵀ) with a Cholesky factor L from its own network (diagonal through
+//! softplus + 1e-4). Chosen: the mean is tanh(μ) (the released sigmoid-scaled mean is the same
+//! family) and the mean and Cholesky factor come from two networks rather than one trunk; the
+//! checkpoint stores the mean network, which is what evaluation uses.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, activation};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::ScalarAdam;
+use super::cql::cql_logsumexp;
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, host, mse, normal, repeat_rows, scalar, uniform};
+use crate::nn::checkpoint::ActorKind;
+use crate::nn::{
+    Actor, Mlp, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device, values,
+};
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CostRegularizer {
+    Released,
+    UpperBound,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct VoceConfig {
+    pub hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub dual_lr: f64,
+    pub gamma: f64,
+    pub tau: f64,
+    pub batch_size: usize,
+    /// Actions per state in the E-step (the code's N).
+    pub sample_action_num: usize,
+    /// KL bound ε between the variational distribution and the old policy.
+    pub dual_constraint: f64,
+    pub m_steps: usize,
+    pub actor_max_grad_norm: f32,
+    /// Sampled actions per source in the conservative terms.
+    pub cql_n_actions: usize,
+    pub target_action_gap: f64,
+    pub cost_regularizer: CostRegularizer,
+    /// Weight of the `upper_bound` cost regularizer.
+    pub cost_upper_bound_weight: f64,
+    pub reward_scale: f32,
+    pub cost_scale: f32,
+    pub done_on_timeout: bool,
+    pub normalize_observations: bool,
+}
+
+impl Default for VoceConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            actor_lr: 2e-3,
+            critic_lr: 1e-3,
+            dual_lr: 1e-3,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 600,
+            sample_action_num: 32,
+            dual_constraint: 0.1,
+            m_steps: 6,
+            actor_max_grad_norm: 0.01,
+            cql_n_actions: 10,
+            target_action_gap: 10.0,
+            cost_regularizer: CostRegularizer::Released,
+            cost_upper_bound_weight: 1.0,
+            reward_scale: 1.0,
+            cost_scale: 1.0,
+            done_on_timeout: false,
+            normalize_observations: false,
+        }
+    }
+}
+
+/// The policy N(tanh μ(s), L(s) L(s)ᵀ).
+#[derive(Module, Debug)]
+pub struct VoceActor {
+    pub mean: TanhGaussianActor,
+    pub chol: Mlp,
+    pub action_dim: usize,
+}
+
+/// Packed index of L_ij (i ≥ j) in the lower triangle, row by row.
+fn tri(i: usize, j: usize) -> usize {
+    i * (i + 1) / 2 + j
+}
+
+impl VoceActor {
+    pub fn new(od: usize, ad: usize, hidden: &[usize], rng: &mut impl rand::Rng, device: &Device) -> Self {
+        let sizes: Vec<usize> = std::iter::once(od).chain(hidden.iter().copied()).chain([ad * (ad + 1) / 2]).collect();
+        Self {
+            mean: TanhGaussianActor::new(od, ad, hidden, rng, device),
+            chol: Mlp::new(&sizes, rng, device),
+            action_dim: ad,
+        }
+    }
+
+    /// Mean [R, d] and packed Cholesky entries [R, d(d+1)/2] (diagonal softplus + 1e-4,
+    /// raw entries clamped to [−5, 20]).
+    pub fn forward(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let d = self.action_dim;
+        let raw = self.chol.forward(obs.clone()).clamp(-5.0, 20.0);
+        let mut cols = Vec::with_capacity(d * (d + 1) / 2);
+        for i in 0..d {
+            for j in 0..=i {
+                let c = raw.clone().narrow(1, tri(i, j), 1);
+                cols.push(if i == j { activation::softplus(c, 1.0) + 1e-4 } else { c });
+            }
+        }
+        (self.mean.mean_action(obs), Tensor::cat(cols, 1))
+    }
+
+    pub fn soft_update(self, online: &VoceActor, tau: f32) -> VoceActor {
+        VoceActor {
+            mean: self.mean.soft_update(&online.mean, tau),
+            chol: self.chol.soft_update(&online.chol, tau),
+            action_dim: self.action_dim,
+        }
+    }
+}
+
+/// log N(a; μ, L Lᵀ) per row from packed Cholesky entries, by forward substitution.
+pub fn cholesky_log_prob(mean: Tensor<2>, chol: Tensor<2>, action: Tensor<2>, d: usize) -> Tensor<2> {
+    let r = action - mean;
+    let entry = |i: usize, j: usize| chol.clone().narrow(1, tri(i, j), 1);
+    let mut x: Vec<Tensor<2>> = Vec::with_capacity(d);
+    let mut quad = None::<Tensor<2>>;
+    let mut log_det = None::<Tensor<2>>;
+    for i in 0..d {
+        let mut v = r.clone().narrow(1, i, 1);
+        for (j, xj) in x.iter().enumerate() {
+            v = v - entry(i, j) * xj.clone();
+        }
+        let xi = v / entry(i, i);
+        let sq = xi.clone().powi_scalar(2);
+        quad = Some(quad.map_or(sq.clone(), |q| q + sq));
+        let ld = entry(i, i).log();
+        log_det = Some(log_det.map_or(ld.clone(), |l| l + ld));
+        x.push(xi);
+    }
+    quad.expect("d ≥ 1") * -0.5 - log_det.expect("d ≥ 1") - 0.5 * d as f32 * (2.0 * std::f32::consts::PI).ln()
+}
+
+/// Samples μ + L·ε and their log-densities.
+fn cholesky_sample(mean: Tensor<2>, chol: Tensor<2>, eps: Tensor<2>, d: usize) -> (Tensor<2>, Tensor<2>) {
+    let cols: Vec<Tensor<2>> = (0..d)
+        .map(|i| {
+            let mut v = mean.clone().narrow(1, i, 1);
+            for j in 0..=i {
+                v = v + chol.clone().narrow(1, tri(i, j), 1) * eps.clone().narrow(1, j, 1);
+            }
+            v
+        })
+        .collect();
+    let a = Tensor::cat(cols, 1);
+    let logp = cholesky_log_prob(mean, chol, a.clone(), d);
+    (a, logp)
+}
+
+/// The E-step dual g(η, λ), its gradient and Hessian, from K·N tables of Q and C (row i holds
+/// state i's N values).
+pub fn dual(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64, eps: f64, c_hat: f64) -> (f64, [f64; 2], [f64; 3]) {
+    let k = q.len() / n;
+    let (mut g, mut ge, mut gl) = (eta * eps + lambda * c_hat, eps, c_hat);
+    let (mut hee, mut hel, mut hll) = (0.0, 0.0, 0.0);
+    let kf = k as f64;
+    for i in 0..k {
+        let f: Vec<f64> = (0..n).map(|j| q[i * n + j] as f64 - lambda * c[i * n + j] as f64).collect();
+        let m = f.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: Vec<f64> = f.iter().map(|v| ((v - m) / eta).exp()).collect();
+        let s: f64 = z.iter().sum();
+        let lse = (s / n as f64).ln();
+        let (mut ef, mut ec, mut eff, mut ecc, mut efc) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for j in 0..n {
+            let p = z[j] / s;
+            let (fv, cv) = (f[j] - m, c[i * n + j] as f64);
+            ef += p * fv;
+            ec += p * cv;
+            eff += p * fv * fv;
+            ecc += p * cv * cv;
+            efc += p * fv * cv;
+        }
+        g += (m + eta * lse) / kf;
+        ge += (lse - ef / eta) / kf;
+        gl -= ec / kf;
+        hee += (eff - ef * ef).max(0.0) / eta.powi(3) / kf;
+        hll += (ecc - ec * ec).max(0.0) / eta / kf;
+        hel += (efc - ef * ec) / (eta * eta) / kf;
+    }
+    (g, [ge, gl], [hee, hel, hll])
+}
+
+pub const DUAL_BOUNDS: (f64, f64) = (1e-6, 1e5);
+
+/// Minimizes the dual over the box by projected Newton steps with backtracking.
+pub fn solve_dual(q: &[f32], c: &[f32], n: usize, eps: f64, c_hat: f64, start: (f64, f64), iters: usize) -> (f64, f64) {
+    let (lo, hi) = DUAL_BOUNDS;
+    let clamp = |v: f64| v.clamp(lo, hi);
+    let mut x = [clamp(start.0), clamp(start.1)];
+    for _ in 0..iters {
+        let (g0, gr, [hee, hel, hll]) = dual(q, c, n, x[0], x[1], eps, c_hat);
+        let fixed = |i: usize| (x[i] <= lo && gr[i] > 0.0) || (x[i] >= hi && gr[i] < 0.0);
+        let mut d = [0.0; 2];
+        match (fixed(0), fixed(1)) {
+            (false, false) => {
+                let det = hee * hll - hel * hel;
+                if det > 1e-300 && hee > 0.0 {
+                    d = [-(hll * gr[0] - hel * gr[1]) / det, -(hee * gr[1] - hel * gr[0]) / det];
+                } else {
+                    d = [-gr[0], -gr[1]];
+                }
+            }
+            (false, true) => d[0] = if hee > 0.0 { -gr[0] / hee } else { -gr[0] },
+            (true, false) => d[1] = if hll > 0.0 { -gr[1] / hll } else { -gr[1] },
+            (true, true) => break,
+        }
+        let mut t = 1.0;
+        let mut moved = false;
+        for _ in 0..40 {
+            let cand = [clamp(x[0] + t * d[0]), clamp(x[1] + t * d[1])];
+            let decrease = gr[0] * (cand[0] - x[0]) + gr[1] * (cand[1] - x[1]);
+            let (g1, _, _) = dual(q, c, n, cand[0], cand[1], eps, c_hat);
+            if g1 <= g0 + 1e-4 * decrease {
+                let step = (cand[0] - x[0]).abs() + (cand[1] - x[1]).abs();
+                x = cand;
+                moved = step > 1e-10 * (1.0 + x[0].abs() + x[1].abs());
+                break;
+            }
+            t *= 0.5;
+        }
+        if !moved {
+            break;
+        }
+    }
+    (x[0], x[1])
+}
+
+/// q_ik = softmax_k((Q_ik − λ·C_ik)/η) per state.
+pub fn variational_weights(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64) -> Vec<f32> {
+    let mut w = Vec::with_capacity(q.len());
+    for (qs, cs) in q.chunks(n).zip(c.chunks(n)) {
+        let f: Vec<f64> = qs.iter().zip(cs).map(|(&a, &b)| (a as f64 - lambda * b as f64) / eta).collect();
+        let m = f.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: Vec<f64> = f.iter().map(|v| (v - m).exp()).collect();
+        let s: f64 = z.iter().sum();
+        w.extend(z.iter().map(|v| (v / s) as f32));
+    }
+    w
+}
+
+pub struct Voce {
+    pub cfg: VoceConfig,
+    pub budget: Budget,
+    actor: VoceActor,
+    actor_target: VoceActor,
+    critic: QEnsemble,
+    critic_target: QEnsemble,
+    cost_critic: QEnsemble,
+    cost_target: QEnsemble,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    cost_opt: ModuleOptimizer,
+    log_alpha_r: f64,
+    log_alpha_c: f64,
+    alpha_r_opt: ScalarAdam,
+    alpha_c_opt: ScalarAdam,
+    pub eta: f64,
+    pub lambda: f64,
+    rng: ChaCha8Rng,
+}
+
+impl Voce {
+    pub fn new(data: &OfflineData, cfg: VoceConfig, seed: u64, budget: Budget) -> Self {
+        let device = train_device();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (od, ad) = (data.observation_dim, data.action_dim);
+        let actor = VoceActor::new(od, ad, &cfg.hidden, &mut rng, &device);
+        let critic = QEnsemble::new(2, od, ad, &cfg.hidden, &mut rng, &device);
+        let cost_critic = QEnsemble::new(2, od, ad, &cfg.hidden, &mut rng, &device);
+        let adam = || AdamConfig::new().with_epsilon(1e-8).init();
+        Self {
+            actor_target: actor.valid(),
+            critic_target: critic.valid(),
+            cost_target: cost_critic.valid(),
+            actor,
+            critic,
+            cost_critic,
+            actor_opt: adam(),
+            critic_opt: adam(),
+            cost_opt: adam(),
+            log_alpha_r: 0.0,
+            log_alpha_c: 0.0,
+            alpha_r_opt: ScalarAdam::new(cfg.dual_lr),
+            alpha_c_opt: ScalarAdam::new(cfg.dual_lr),
+            eta: 0.1,
+            lambda: 0.1,
+            rng,
+            budget,
+            cfg,
+        }
+    }
+
+    /// N actions per row of `obs` from `actor` (plain device), clipped to the action box, with
+    /// the log-densities of the unclipped samples.
+    fn sample(&mut self, actor: &VoceActor, obs: Tensor<2>, n: usize) -> (Tensor<2>, Tensor<2>) {
+        let ad = self.actor.action_dim;
+        let rows = obs.dims()[0] * n;
+        let (mean, chol) = actor.forward(repeat_rows(obs, n));
+        let eps = normal(&mut self.rng, rows, ad, &base_device());
+        let (a, logp) = cholesky_sample(mean, chol, eps, ad);
+        (a.clamp(-1.0, 1.0), logp)
+    }
+
+    /// One conservative critic step; returns (TD loss, mean gap, updated critic).
+    #[allow(clippy::too_many_arguments)]
+    fn critic_step(
+        &mut self,
+        critic: QEnsemble,
+        opt_is_cost: bool,
+        obs: &Tensor<2>,
+        act: &Tensor<2>,
+        y: Tensor<2>,
+        x: &Tensor<2>,
+        logp_next: &Tensor<2>,
+        logp_cur: &Tensor<2>,
+    ) -> (f64, f64, QEnsemble) {
+        let (bsz, n, ad) = (obs.dims()[0], self.cfg.cql_n_actions.max(1), self.actor.action_dim);
+        let gap_target = self.cfg.target_action_gap;
+        let alpha = if opt_is_cost { self.log_alpha_c } else { self.log_alpha_r }.exp().clamp(0.0, 1e6);
+        let q_data = critic.forward(obs.clone(), act.clone());
+        let (mut loss, mut td_sum, mut gaps) = (None::<Tensor<1>>, 0.0, Vec::new());
+        for (net, q) in critic.nets.iter().zip(q_data) {
+            let q_all = net.forward(x.clone());
+            let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);
+            let (lp_n, lp_c) = (logp_next.clone().reshape([bsz, n]), logp_cur.clone().reshape([bsz, n]));
+            let (gap, weight, offset) = match (opt_is_cost, self.cfg.cost_regularizer) {
+                (false, _) => {
+                    ((cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
+                }
+                // As released: uniform actions enter with a flipped sign.
+                (true, CostRegularizer::Released) => {
+                    let flipped = part(0).neg();
+                    ((cql_logsumexp(flipped, part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
+                }
+                // Upper bound: data down, sampled actions up.
+                (true, CostRegularizer::UpperBound) => (
+                    (q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(),
+                    self.cfg.cost_upper_bound_weight,
+                    0.0,
+                ),
+            };
+            let td = mse(q, y.clone());
+            td_sum += scalar(td.clone());
+            gaps.push(scalar(gap.clone()));
+            let l = td + (gap - offset as f32) * weight as f32;
+            loss = Some(match loss {
+                Some(acc) => acc + l,
+                None => l,
+            });
+        }
+        let loss = loss.expect("two critics");
+        let grads = GradientsParams::from_grads(loss.backward(), &critic);
+        let critic = if opt_is_cost {
+            self.cost_opt.step(self.cfg.critic_lr, critic, grads)
+        } else {
+            self.critic_opt.step(self.cfg.critic_lr, critic, grads)
+        };
+        let dual_tuned = !opt_is_cost || self.cfg.cost_regularizer == CostRegularizer::Released;
+        if dual_tuned {
+            let g: f64 = gaps.iter().map(|d| -0.5 * alpha * (d - gap_target)).sum();
+            if opt_is_cost {
+                self.alpha_c_opt.step(&mut self.log_alpha_c, g);
+            } else {
+                self.alpha_r_opt.step(&mut self.log_alpha_r, g);
+            }
+        }
+        (td_sum, gaps.iter().sum::<f64>() / gaps.len() as f64, critic)
+    }
+}
+
+impl OfflineAlgorithm for Voce {
+    fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
+        let (base, device) = (base_device(), train_device());
+        let idx = data.sample(&mut self.rng, self.cfg.batch_size);
+        let (bsz, ad) = (idx.len(), data.action_dim);
+        let (n_cql, n_e) = (self.cfg.cql_n_actions.max(1), self.cfg.sample_action_num.max(1));
+        let (rs, cs, dt) = (self.cfg.reward_scale, self.cfg.cost_scale, self.cfg.done_on_timeout);
+        let tb = data.batch(&idx, rs, cs, dt, &base);
+        let b = data.batch(&idx, rs, cs, dt, &device);
+        let gamma = self.cfg.gamma as f32;
+
+        // Targets with the current policy's next actions.
+        let actor_v = self.actor.valid();
+        let (a_next, _) = self.sample(&actor_v, tb.next_obs.clone(), 1);
+        let y = tb.rewards.clone()
+            + tb.not_done.clone() * self.critic_target.min(tb.next_obs.clone(), a_next.clone()) * gamma;
+        let yc = tb.costs.clone() + tb.not_done.clone() * self.cost_target.min(tb.next_obs.clone(), a_next) * gamma;
+        let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
+
+        // Conservative terms' action sets, all evaluated at s.
+        let (a_cur, lp_cur) = self.sample(&actor_v, tb.obs.clone(), n_cql);
+        let (a_nx, lp_nx) = self.sample(&actor_v, tb.next_obs.clone(), n_cql);
+        let up = |t: Tensor<2>, cols: usize| tensor2(values(t), bsz * n_cql, cols, &device);
+        let (a_cur, lp_cur, a_nx, lp_nx) = (up(a_cur, ad), up(lp_cur, 1), up(a_nx, ad), up(lp_nx, 1));
+        let a_uni = uniform(&mut self.rng, bsz * n_cql, ad, -1.0, 1.0, &device);
+        let obs_rep = repeat_rows(b.obs.clone(), n_cql);
+        let x = Tensor::cat(
+            vec![
+                Tensor::cat(vec![obs_rep.clone(), a_uni], 1),
+                Tensor::cat(vec![obs_rep.clone(), a_nx], 1),
+                Tensor::cat(vec![obs_rep, a_cur], 1),
+            ],
+            0,
+        );
+        let (td, gap_r, critic) =
+            self.critic_step(self.critic.clone(), false, &b.obs, &b.actions, y, &x, &lp_nx, &lp_cur);
+        self.critic = critic;
+        let (tdc, gap_c, cost_critic) =
+            self.critic_step(self.cost_critic.clone(), true, &b.obs, &b.actions, yc, &x, &lp_nx, &lp_cur);
+        self.cost_critic = cost_critic;
+
+        // E-step on the target critics with the old policy's actions.
+        let (a_e, _) = self.sample(&self.actor_target.clone(), tb.obs.clone(), n_e);
+        let obs_e = repeat_rows(tb.obs.clone(), n_e);
+        let q = host(self.critic_target.min(obs_e.clone(), a_e.clone()));
+        let c = host(self.cost_target.min(obs_e, a_e.clone()));
+        let c_hat = self.budget.threshold * self.cfg.cost_scale as f64;
+        let (eta, lambda) = solve_dual(&q, &c, n_e, self.cfg.dual_constraint, c_hat, (self.eta, self.lambda), 20);
+        self.eta = eta;
+        self.lambda = lambda;
+        let weights = tensor2(variational_weights(&q, &c, n_e, eta, lambda), bsz * n_e, 1, &device);
+        let a_e = tensor2(values(a_e), bsz * n_e, ad, &device);
+
+        // M-step: decoupled weighted maximum likelihood.
+        let (mu_b, chol_b) = self.actor_target.forward(tb.obs.clone());
+        let mu_b = tensor2(values(repeat_rows(mu_b, n_e)), bsz * n_e, ad, &device);
+        let cols = ad * (ad + 1) / 2;
+        let chol_b = tensor2(values(repeat_rows(chol_b, n_e)), bsz * n_e, cols, &device);
+        let mut m_loss = 0.0;
+        for _ in 0..self.cfg.m_steps {
+            let (mu, chol) = self.actor.forward(b.obs.clone());
+            let (mu, chol) = (repeat_rows(mu, n_e), repeat_rows(chol, n_e));
+            let lp = cholesky_log_prob(mu, chol_b.clone(), a_e.clone(), ad)
+                + cholesky_log_prob(mu_b.clone(), chol, a_e.clone(), ad);
+            let loss = (weights.clone() * lp).mean().neg();
+            m_loss = scalar(loss.clone());
+            let mut grads = GradientsParams::from_grads(loss.backward(), &self.actor);
+            clip_global_norm(&mut grads, &self.actor, self.cfg.actor_max_grad_norm);
+            self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
+        }
+
+        let tau = self.cfg.tau as f32;
+        self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
+        self.cost_target = self.cost_target.clone().soft_update(&self.cost_critic.valid(), tau);
+        self.actor_target = self.actor_target.clone().soft_update(&self.actor.valid(), tau);
+        vec![
+            ("td_loss", td),
+            ("cost_td_loss", tdc),
+            ("reward_gap", gap_r),
+            ("cost_gap", gap_c),
+            ("m_loss", m_loss),
+            ("eta", eta),
+            ("lambda", lambda),
+        ]
+    }
+
+    fn actor(&self) -> Actor {
+        Actor::Gaussian(self.actor.mean.valid())
+    }
+
+    fn actor_layout(&self) -> (Vec<usize>, ActorKind) {
+        (self.cfg.hidden.clone(), ActorKind::TanhGaussian)
+    }
+}

@@ -1,0 +1,389 @@
+//! The offline algorithms' loss pieces on hand-computed cases (spec §6), and every algorithm
+//! running a few hundred updates on a tiny dataset without a non-finite value.
+
+use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
+use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
+use offsafe::algorithms::c_crr::{CCrr, CCrrConfig};
+use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
+use offsafe::algorithms::cpq::{Cpq, CpqConfig, quantile};
+use offsafe::algorithms::cpql::{Cpql, CpqlConfig, peng_q_lambda};
+use offsafe::algorithms::cql::{Cql, CqlConfig, cql_logsumexp};
+use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
+use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
+use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
+use offsafe::algorithms::voce::{Voce, VoceConfig, cholesky_log_prob, dual, solve_dual, variational_weights};
+use offsafe::datasets::Flat;
+use offsafe::nn::{base_device, tensor2, values};
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol * (1.0 + b.abs())
+}
+
+#[test]
+fn cql_logsumexp_matches_the_direct_formula() {
+    let d = base_device();
+    // One state, N = 2 per source, 2-D actions: the uniform density is 0.5² → log 0.25.
+    let qu = [1.0f32, 2.0];
+    let qn = [0.5f32, -1.0];
+    let qc = [3.0f32, 0.0];
+    let lpn = [-0.3f32, 0.2];
+    let lpc = [-1.0f32, -2.0];
+    let t = |v: &[f32]| tensor2(v.to_vec(), 1, 2, &d);
+    let got = values(cql_logsumexp(t(&qu), t(&qn), t(&qc), t(&lpn), t(&lpc), 2))[0] as f64;
+    let logits: Vec<f64> = qu
+        .iter()
+        .map(|&q| q as f64 - 0.25f64.ln())
+        .chain(qn.iter().zip(&lpn).map(|(&q, &l)| (q - l) as f64))
+        .chain(qc.iter().zip(&lpc).map(|(&q, &l)| (q - l) as f64))
+        .collect();
+    let want = logits.iter().map(|x| x.exp()).sum::<f64>().ln();
+    assert!(close(got, want, 1e-5), "{got} vs {want}");
+}
+
+#[test]
+fn pengs_q_lambda_target_equals_hand_computed_values() {
+    let (g, r, b) = (0.9f32, [1.0f32, 2.0, 3.0, 4.0, 5.0], [10.0f32, 20.0, 30.0, 40.0, 50.0]);
+    let live = [1.0f32; 5];
+    // λ = 0: the one-step target.
+    assert!((peng_q_lambda(&r, &live, &b, 5, g, 0.0) - (1.0 + 0.9 * 10.0)).abs() < 1e-5);
+    // λ = 1: the n-step return bootstrapped at the last step.
+    let nstep = 1.0 + 0.9 * 2.0 + 0.81 * 3.0 + 0.729 * 4.0 + 0.6561 * 5.0 + 0.59049 * 50.0;
+    assert!((peng_q_lambda(&r, &live, &b, 5, g, 1.0) - nstep).abs() < 1e-4);
+    // λ = 0.5 by the recursion, by hand.
+    let g4 = 5.0 + 0.9 * 50.0;
+    let g3 = 4.0 + 0.9 * (0.5 * 40.0 + 0.5 * g4);
+    let g2 = 3.0 + 0.9 * (0.5 * 30.0 + 0.5 * g3);
+    let g1 = 2.0 + 0.9 * (0.5 * 20.0 + 0.5 * g2);
+    let g0 = 1.0 + 0.9 * (0.5 * 10.0 + 0.5 * g1);
+    assert!((peng_q_lambda(&r, &live, &b, 5, g, 0.5) - g0).abs() < 1e-4);
+    // A terminal at step 2 zeroes everything after it.
+    let dead = [1.0f32, 1.0, 0.0, 1.0, 1.0];
+    let want = 1.0 + 0.9 * (0.5 * 10.0 + 0.5 * (2.0 + 0.9 * (0.5 * 20.0 + 0.5 * 3.0)));
+    assert!((peng_q_lambda(&r, &dead, &b, 5, g, 0.5) - want).abs() < 1e-4);
+    // A short (truncated) segment of 2 steps bootstraps at its own last step.
+    let want = 1.0 + 0.9 * (0.5 * 10.0 + 0.5 * (2.0 + 0.9 * 20.0));
+    assert!((peng_q_lambda(&r, &live, &b, 2, g, 0.5) - want).abs() < 1e-4);
+}
+
+#[test]
+fn budget_threshold_and_pid_lagrangian_follow_the_spec() {
+    // κ = 20 over L = 1000 at γ = 0.99 → ĉ ≈ 2.0 (spec §1.3).
+    assert!(close(cost_threshold(20.0, 0.99, 1000), 1.99991, 1e-4));
+    // PID by hand with K = (0.1, 0.003, 0.001), threshold 2: errors 1, 3, −1.
+    let mut pid = PidLagrangian::new([0.1, 0.003, 0.001]);
+    assert!(close(pid.control(3.0, 2.0), 0.1 * 1.0 + 0.003 * 1.0 + 0.001 * 1.0, 1e-12));
+    assert!(close(pid.control(5.0, 2.0), 0.1 * 3.0 + 0.003 * 4.0 + 0.001 * 2.0, 1e-12));
+    assert!(close(pid.control(1.0, 2.0), 0.003 * 3.0, 1e-12));
+    // Falls to 0 once the integral is spent.
+    for _ in 0..10 {
+        pid.control(0.0, 2.0);
+    }
+    assert_eq!(pid.lambda, 0.0);
+}
+
+#[test]
+fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (k, n) = (6, 8);
+    let q: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..3.0)).collect();
+    let c: Vec<f32> = (0..k * n).map(|_| rng.random_range(0.0..4.0)).collect();
+    let (eps, c_hat) = (0.1, 1.0);
+    let (eta, lambda) = solve_dual(&q, &c, n, eps, c_hat, (0.1, 0.1), 50);
+    let g_star = dual(&q, &c, n, eta, lambda, eps, c_hat).0;
+    // Brute force over a log grid in η and a linear grid in λ.
+    let mut best = f64::INFINITY;
+    for i in 0..200 {
+        let e = 10f64.powf(-3.0 + 4.0 * i as f64 / 199.0);
+        for j in 0..200 {
+            let l = 5.0 * j as f64 / 199.0;
+            best = best.min(dual(&q, &c, n, e, l, eps, c_hat).0);
+        }
+    }
+    assert!(g_star <= best + 1e-6, "solver {g_star} vs grid {best} at η = {eta}, λ = {lambda}");
+    // Convexity along a segment.
+    let mid = dual(&q, &c, n, 0.5 * (0.05 + 2.0), 0.5 * (0.2 + 3.0), eps, c_hat).0;
+    let ends = 0.5 * (dual(&q, &c, n, 0.05, 0.2, eps, c_hat).0 + dual(&q, &c, n, 2.0, 3.0, eps, c_hat).0);
+    assert!(mid <= ends + 1e-12);
+    // λ's gradient: negative (λ rises) when the expected cost exceeds ĉ.
+    let high = dual(&q, &c, n, 1.0, 0.0, eps, 0.1).1[1];
+    let low = dual(&q, &c, n, 1.0, 0.0, eps, 10.0).1[1];
+    assert!(high < 0.0 && low > 0.0);
+    let w = variational_weights(&q, &c, n, eta, lambda);
+    for row in w.chunks(n) {
+        assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn cholesky_log_prob_matches_the_closed_form() {
+    let dv = base_device();
+    // L = [[2, 0], [0.5, 1.5]], μ = (0.1, −0.2), a = (1, 0.3).
+    let (l00, l10, l11) = (2.0f64, 0.5, 1.5);
+    let mean = tensor2(vec![0.1, -0.2], 1, 2, &dv);
+    let chol = tensor2(vec![l00 as f32, l10 as f32, l11 as f32], 1, 3, &dv);
+    let a = tensor2(vec![1.0, 0.3], 1, 2, &dv);
+    let got = values(cholesky_log_prob(mean, chol, a, 2))[0] as f64;
+    // Σ = L Lᵀ; log N by the explicit inverse and determinant.
+    let (s00, s01, s11) = (l00 * l00, l00 * l10, l10 * l10 + l11 * l11);
+    let det = s00 * s11 - s01 * s01;
+    let (r0, r1) = (0.9, 0.5);
+    let quad = (s11 * r0 * r0 - 2.0 * s01 * r0 * r1 + s00 * r1 * r1) / det;
+    let want = -0.5 * quad - 0.5 * det.ln() - (2.0 * std::f64::consts::PI).ln();
+    assert!(close(got, want, 1e-5), "{got} vs {want}");
+}
+
+#[test]
+fn coptidice_f_is_continuous_and_iql_expectile_weights_sides() {
+    for x in [1.0 - 1e-9, 1.0] {
+        assert!(f_soft_chi(x).abs() < 1e-8);
+    }
+    assert!((f_prime_inverse(-1e-12) - f_prime_inverse(0.0)).abs() < 1e-9);
+    // (f')⁻¹ inverts f' = log x below 1 and x − 1 above.
+    assert!(close(f_prime_inverse(0.3f64.ln()), 0.3, 1e-12));
+    assert!(close(f_prime_inverse(1.5), 2.5, 1e-12));
+    // τ = 0.7: positive residuals weigh 0.7, negative 0.3.
+    assert!(close(expectile_loss(&[2.0, -2.0], 0.7) as f64, (0.7 * 4.0 + 0.3 * 4.0) / 2.0, 1e-6));
+    assert!(close(expectile_loss(&[1.0], 0.9) as f64, 0.9, 1e-6));
+    assert_eq!(quantile(&[5.0, 1.0, 3.0, 2.0, 4.0], 0.75), 4.0);
+}
+
+/// A tiny dataset: a 2-D point pushed by 2-D actions toward the origin over 4 episodes of 25
+/// steps; cost 1 while x > 0.5; the last episode ends in a terminal.
+fn tiny() -> Flat {
+    let (od, ad) = (2, 2);
+    let mut f = Flat {
+        observation_dim: od,
+        action_dim: ad,
+        observations: vec![],
+        next_observations: vec![],
+        actions: vec![],
+        rewards: vec![],
+        costs: vec![],
+        terminals: vec![],
+        timeouts: vec![],
+        episode_starts: vec![],
+    };
+    for e in 0..4 {
+        f.episode_starts.push(f.rewards.len());
+        let mut s = [1.0f32 - 0.4 * e as f32, 0.5];
+        for t in 0..25 {
+            let a = [(-s[0]).clamp(-1.0, 1.0) * 0.8, ((t as f32) * 0.7).sin() * 0.5];
+            let n = [s[0] + 0.1 * a[0], s[1] + 0.1 * a[1]];
+            f.observations.extend_from_slice(&s);
+            f.next_observations.extend_from_slice(&n);
+            f.actions.extend_from_slice(&a);
+            f.rewards.push(-n[0].abs());
+            f.costs.push(if n[0] > 0.5 { 1.0 } else { 0.0 });
+            let last = t == 24;
+            f.terminals.push((last && e == 3) as u8);
+            f.timeouts.push((last && e != 3) as u8);
+            s = n;
+        }
+    }
+    f
+}
+
+#[test]
+fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
+    let flat = tiny();
+    let h = vec![16, 16];
+    let data = OfflineData::new(&flat, true);
+    assert_eq!(data.initial.iter().sum::<f32>(), 4.0);
+    assert!(data.initial[0] == 1.0 && data.initial[25] == 1.0 && data.initial[1] == 0.0);
+    let budget = Budget::new(3.0, 0.99, 25);
+    // Episode costs: the first two start above 0.5 and pay for it.
+    let safe = safe_transitions(&data, 3.0);
+    assert!(!safe.is_empty() && safe.len() < data.len());
+    let mut algos: Vec<(&str, Box<dyn OfflineAlgorithm>)> = vec![
+        ("bc", Box::new(Bc::new(&data, BcConfig { hidden: h.clone(), batch_size: 32, ..Default::default() }, 0, None))),
+        (
+            "bc-safe",
+            Box::new(Bc::new(
+                &data,
+                BcConfig { hidden: h.clone(), batch_size: 32, ..Default::default() },
+                0,
+                Some(safe),
+            )),
+        ),
+        (
+            "td3-bc",
+            Box::new(Td3Bc::new(&data, Td3BcConfig { hidden: h.clone(), batch_size: 32, ..Default::default() }, 0)),
+        ),
+        (
+            "cql",
+            Box::new(Cql::new(
+                &data,
+                CqlConfig {
+                    actor_hidden: h.clone(),
+                    critic_hidden: h.clone(),
+                    batch_size: 32,
+                    cql_n_actions: 3,
+                    lagrange: true,
+                    ..Default::default()
+                },
+                0,
+            )),
+        ),
+        (
+            "cpql",
+            Box::new(Cpql::new(
+                &data,
+                CpqlConfig {
+                    cql: CqlConfig {
+                        actor_hidden: h.clone(),
+                        critic_hidden: h.clone(),
+                        batch_size: 32,
+                        cql_n_actions: 3,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
+                0,
+            )),
+        ),
+        (
+            "iql",
+            Box::new(Iql::new(&data, IqlConfig { hidden: h.clone(), batch_size: 32, ..Default::default() }, 0, 200)),
+        ),
+        (
+            "bcq-lag",
+            Box::new(BcqLag::new(
+                &data,
+                BcqLagConfig {
+                    hidden: h.clone(),
+                    vae_hidden: h.clone(),
+                    batch_size: 32,
+                    sample_action_num: 3,
+                    ..Default::default()
+                },
+                0,
+                budget,
+            )),
+        ),
+        (
+            "cpq",
+            Box::new(Cpq::new(
+                &data,
+                CpqConfig {
+                    hidden: h.clone(),
+                    vae_hidden: h.clone(),
+                    batch_size: 32,
+                    sample_action_num: 3,
+                    ..Default::default()
+                },
+                0,
+                budget,
+            )),
+        ),
+        (
+            "coptidice",
+            Box::new(CoptiDice::new(
+                &data,
+                CoptiDiceConfig { hidden: h.clone(), batch_size: 32, ..Default::default() },
+                0,
+                budget,
+            )),
+        ),
+        (
+            "c-crr",
+            Box::new(CCrr::new(
+                &data,
+                CCrrConfig { hidden: h.clone(), batch_size: 32, sample_action_num: 3, ..Default::default() },
+                0,
+                budget,
+            )),
+        ),
+        (
+            "voce",
+            Box::new(Voce::new(
+                &data,
+                VoceConfig {
+                    hidden: h.clone(),
+                    batch_size: 16,
+                    sample_action_num: 8,
+                    cql_n_actions: 3,
+                    m_steps: 2,
+                    ..Default::default()
+                },
+                0,
+                budget,
+            )),
+        ),
+    ];
+    let obs = tensor2(vec![0.3, -0.1, -1.0, 0.4], 2, 2, &base_device());
+    for (name, algo) in algos.iter_mut() {
+        let steps = if *name == "voce" { 60 } else { 200 };
+        for step in 0..steps {
+            for (metric, v) in algo.update(&data) {
+                assert!(v.is_finite(), "{name}: {metric} = {v} at update {step}");
+            }
+        }
+        let a = values(algo.actor().mean_action(obs.clone()));
+        assert!(a.iter().all(|x| x.is_finite() && x.abs() <= 1.0), "{name}: actions {a:?}");
+    }
+}
+
+#[test]
+fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let h = vec![16, 16];
+    // κ = 0: any cost is too much.
+    let budget = Budget::new(0.0, 0.99, 25);
+    let mut bcq = BcqLag::new(
+        &data,
+        BcqLagConfig {
+            hidden: h.clone(),
+            vae_hidden: h.clone(),
+            batch_size: 32,
+            sample_action_num: 3,
+            ..Default::default()
+        },
+        0,
+        budget,
+    );
+    let mut copti = CoptiDice::new(
+        &data,
+        CoptiDiceConfig { hidden: h.clone(), batch_size: 64, scalar_lr: 1e-2, ..Default::default() },
+        0,
+        budget,
+    );
+    let lambda0 = copti.lambda_raw;
+    for _ in 0..100 {
+        bcq.update(&data);
+        copti.update(&data);
+    }
+    assert!(bcq.pid.lambda > 0.0 && bcq.pid.integral > 0.0, "BCQ-Lag λ {}", bcq.pid.lambda);
+    assert!(copti.lambda_raw > lambda0, "COptiDICE λ_raw {lambda0} → {}", copti.lambda_raw);
+    // A generous budget lets COptiDICE's λ fall.
+    let mut loose = CoptiDice::new(
+        &data,
+        CoptiDiceConfig { hidden: h, batch_size: 64, scalar_lr: 1e-2, ..Default::default() },
+        0,
+        Budget::new(1e4, 0.99, 25),
+    );
+    for _ in 0..100 {
+        loose.update(&data);
+    }
+    assert!(loose.lambda_raw < lambda0);
+}
+
+#[test]
+fn training_is_deterministic_for_a_seed() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let run = || {
+        let cfg = CqlConfig {
+            actor_hidden: vec![8],
+            critic_hidden: vec![8],
+            batch_size: 16,
+            cql_n_actions: 2,
+            ..Default::default()
+        };
+        let mut cql = Cql::new(&data, cfg, 7);
+        let m: Vec<f64> = (0..20).flat_map(|_| cql.update(&data).into_iter().map(|x| x.1)).collect();
+        (m, values(cql.actor().mean_action(tensor2(vec![0.2, 0.1], 1, 2, &base_device()))))
+    };
+    assert_eq!(run(), run());
+}
