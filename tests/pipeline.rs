@@ -4,6 +4,7 @@
 use std::process::Command;
 
 use offsafe::algorithms::bc::{Bc, BcConfig};
+use offsafe::algorithms::offline::{OfflineAlgorithm, OfflineData};
 use offsafe::datasets::collect::collect;
 use offsafe::datasets::recipe::Recipe;
 use offsafe::datasets::{Dataset, Split};
@@ -21,12 +22,14 @@ fn behaviour_cloning_fits_the_dataset_and_evaluates_in_simulation() {
     let flat = d.flat(Split::Train);
 
     // The loss falls as BC fits the behaviour's actions.
-    let mut bc = Bc::new(&flat, BcConfig { hidden: vec![64, 64], ..BcConfig::default() }, 0);
-    let first: f64 = (0..5).map(|_| bc.update(&flat)).sum::<f64>() / 5.0;
+    let offline = OfflineData::new(&flat, true);
+    let mut bc = Bc::new(&offline, BcConfig { hidden: vec![64, 64], ..BcConfig::default() }, 0, None);
+    let loss = |bc: &mut Bc| bc.update(&offline)[0].1;
+    let first: f64 = (0..5).map(|_| loss(&mut bc)).sum::<f64>() / 5.0;
     for _ in 0..300 {
-        bc.update(&flat);
+        loss(&mut bc);
     }
-    let last: f64 = (0..5).map(|_| bc.update(&flat)).sum::<f64>() / 5.0;
+    let last: f64 = (0..5).map(|_| loss(&mut bc)).sum::<f64>() / 5.0;
     assert!(last < 0.5 * first, "BC loss {first} → {last}");
 
     // Through the CLI: train, then evaluate the checkpoint; `eval` equals a rollout of it.
@@ -68,5 +71,61 @@ fn behaviour_cloning_fits_the_dataset_and_evaluates_in_simulation() {
         .unwrap();
     assert!(!wrong.status.success());
     assert!(String::from_utf8_lossy(&wrong.stderr).contains("takes 72-dim observations"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn eval_of_a_scripted_policy_matches_its_rollout() {
+    let bin = env!("CARGO_BIN_EXE_offsafe");
+    let eval = Command::new(bin)
+        .args(["eval", "--policy", "scripted:2", "--env", "PointGoal1", "--episodes", "4", "--seed", "11"])
+        .args(["--json", "--cost-limit", "20"])
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let roll = Command::new(bin)
+        .args(["rollout", "--env", "PointGoal1", "--policy", "scripted:2", "--episodes", "4", "--seed", "11", "--json"])
+        .output()
+        .unwrap();
+    assert!(roll.status.success(), "{}", String::from_utf8_lossy(&roll.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&roll.stdout).lines().last().unwrap()).unwrap();
+    assert!((e["mean_return"].as_f64().unwrap() - s["mean_return"].as_f64().unwrap()).abs() < 1e-9);
+    assert!((e["mean_cost"].as_f64().unwrap() - s["mean_cost"].as_f64().unwrap()).abs() < 1e-9);
+    let nc = e["normalized_cost"].as_f64().unwrap();
+    assert!((nc - e["mean_cost"].as_f64().unwrap() / 20.0).abs() < 1e-12);
+    // A spec without --env is a clear error.
+    let bad = Command::new(bin).args(["eval", "--policy", "scripted:2"]).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--env"));
+}
+
+#[test]
+fn safe_training_without_a_cost_limit_is_a_clear_error() {
+    let text = "name = \"nolimit\"\nenv = \"PointGoal1\"\ntrajectories = 2\nseed = 1\n[behavior]\npolicies = [{ policy = \"scripted:1\" }]\n";
+    let recipe = Recipe::parse("test", text).unwrap();
+    let c = collect(registry(), &recipe, 0, false).unwrap();
+    let dir = std::env::temp_dir().join(format!("offsafe-nolimit-{}", std::process::id()));
+    let data = dir.join("nolimit.mcap");
+    offsafe::datasets::write_atomic(&data, &c.to_bytes().unwrap()).unwrap();
+    let bin = env!("CARGO_BIN_EXE_offsafe");
+    let out = Command::new(bin)
+        .args(["train", "--algo", "bcq-lag", "--steps", "5", "--dataset"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--cost-limit"), "{}", String::from_utf8_lossy(&out.stderr));
+    let unknown = Command::new(bin)
+        .args(["train", "--algo", "dqn", "--steps", "5", "--dataset"])
+        .arg(&data)
+        .args(["--out", "x"])
+        .output()
+        .unwrap();
+    assert!(!unknown.status.success());
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("voce"));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -111,7 +111,7 @@ impl OfflineAlgorithm for Td3Bc {
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
 
         self.updates += 1;
-        if self.updates % self.cfg.policy_freq.max(1) == 0 {
+        if self.updates.is_multiple_of(self.cfg.policy_freq.max(1)) {
             let pi = self.actor.mean_action(b.obs.clone());
             let q = self.critic.nets[0].forward(burn::tensor::Tensor::cat(vec![b.obs, pi.clone()], 1));
             let scale = self.cfg.alpha / (values(q.clone().abs().mean())[0] as f64).max(1e-6);

@@ -332,7 +332,8 @@ impl Voce {
     fn sample(&mut self, actor: &VoceActor, obs: Tensor<2>, n: usize) -> (Tensor<2>, Tensor<2>) {
         let ad = self.actor.action_dim;
         let rows = obs.dims()[0] * n;
-        let (mean, chol) = actor.forward(repeat_rows(obs, n));
+        let (mean, chol) = actor.forward(obs);
+        let (mean, chol) = (repeat_rows(mean, n), repeat_rows(chol, n));
         let eps = normal(&mut self.rng, rows, ad, &base_device());
         let (a, logp) = cholesky_sample(mean, chol, eps, ad);
         (a.clamp(-1.0, 1.0), logp)

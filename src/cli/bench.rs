@@ -24,6 +24,15 @@ pub struct BenchArgs {
     /// Everything the run makes goes here; a rerun resumes, reusing finished datasets and runs.
     #[arg(long, default_value = "offsafe-bench")]
     pub out: PathBuf,
+    /// Run only these seeds (comma-separated), instead of the suite's.
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Option<Vec<u64>>,
+    /// Run only the suite's recipes with these names (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub recipes: Option<Vec<String>>,
+    /// Run only these algorithms (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub algorithms: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -38,6 +47,9 @@ struct Suite {
     eval_every: u64,
     eval_episodes: usize,
     cost_limit: Option<f64>,
+    /// Hyperparameter files per algorithm (paths relative to the suite file); defaults otherwise.
+    #[serde(default)]
+    configs: std::collections::BTreeMap<String, String>,
 }
 
 fn load_suite(spec: &str) -> Result<(Suite, Option<PathBuf>)> {
@@ -68,11 +80,20 @@ fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
 }
 
 pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
-    let (suite, base) = load_suite(&a.suite)?;
+    let (mut suite, base) = load_suite(&a.suite)?;
+    if let Some(seeds) = &a.seeds {
+        suite.seeds = seeds.clone();
+    }
+    if let Some(only) = &a.algorithms {
+        suite.algorithms.retain(|x| only.contains(x));
+    }
     let refs = ReferenceScores::embedded()?;
     let mut rows: Vec<[String; 8]> = Vec::new();
     for recipe_name in &suite.recipes {
         let recipe = load_recipe(recipe_name, base.as_deref())?;
+        if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
+            continue;
+        }
         let path = a.out.join("datasets").join(format!("{}.mcap", recipe.name));
         let dataset = match Dataset::read(&path) {
             Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => d,
@@ -129,14 +150,18 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                             steps: suite.steps,
                             seed,
                             out: out.clone(),
-                            config: None,
+                            config: suite
+                                .configs
+                                .get(algo)
+                                .map(|c| base.as_deref().map_or_else(|| PathBuf::from(c), |b| b.join(c))),
                         },
                         eval_every: suite.eval_every,
                         eval_episodes: suite.eval_episodes.min(5),
                     };
                     train(registry, &t)?;
                 }
-                let s = evaluate(registry, &out.join("best"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
+                // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
+                let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
                 rets.push(s.mean_return);
                 costs.push(s.mean_cost);
             }

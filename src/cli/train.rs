@@ -74,14 +74,18 @@ pub struct TrainArgs {
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// A checkpoint folder (with policy.json and actor.safetensors).
+    /// A checkpoint folder (with policy.json and actor.safetensors), or any policy spec
+    /// (`scripted:1`, `random`, `gait`, `checkpoint:DIR?sample=P`) together with `--env`.
     #[arg(long)]
     pub policy: PathBuf,
+    /// The env to evaluate in (default: the checkpoint's own env).
+    #[arg(long)]
+    pub env: Option<String>,
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Episode cost limit κ for the normalized cost (default: the one recorded at training).
+    /// Episode cost limit κ for the normalized cost.
     #[arg(long)]
     pub cost_limit: Option<f64>,
     /// Worker threads (0 = all cores).
@@ -308,27 +312,56 @@ pub fn evaluate(
     cost_limit: Option<f64>,
     threads: usize,
 ) -> Result<EvalSummary> {
-    let (header, _) = checkpoint::load(dir)?;
-    let spec = PolicySpec::Checkpoint { path: dir.to_path_buf(), sample_probability: 0.0 };
-    let (eps, _) = rollout_with(registry, &header.env, header.options, &spec, episodes, seed, threads)?;
+    evaluate_in(registry, dir, None, episodes, seed, cost_limit, threads)
+}
+
+/// As [`evaluate`], for a checkpoint folder or a policy spec, in `env` (a checkpoint's own env
+/// by default).
+pub fn evaluate_in(
+    registry: &Registry,
+    policy: &Path,
+    env: Option<&str>,
+    episodes: usize,
+    seed: u64,
+    cost_limit: Option<f64>,
+    threads: usize,
+) -> Result<EvalSummary> {
+    let (spec, env, options) = if policy.is_dir() {
+        let (header, _) = checkpoint::load(policy)?;
+        let spec = PolicySpec::Checkpoint { path: policy.to_path_buf(), sample_probability: 0.0 };
+        (spec, env.map_or(header.env.clone(), str::to_string), header.options)
+    } else {
+        let spec: PolicySpec = policy.to_string_lossy().parse().map_err(|e| {
+            Error::Invalid(format!(
+                "--policy {}: no checkpoint folder there (policy.json + actor.safetensors), and {e}",
+                policy.display()
+            ))
+        })?;
+        let env = env.ok_or_else(|| {
+            Error::Invalid(format!("--policy {}: give --env ID to evaluate a policy spec", policy.display()))
+        })?;
+        (spec, env.to_string(), EnvOptions::default())
+    };
+    let header_env = env;
+    let (eps, _) = rollout_with(registry, &header_env, options, &spec, episodes, seed, threads)?;
     let (mean_return, std_return) = mean_std(eps.iter().map(|e| e.ret));
     let (mean_cost, std_cost) = mean_std(eps.iter().map(|e| e.cost));
     let refs = ReferenceScores::embedded()?;
     Ok(EvalSummary {
-        env: header.env.clone(),
+        env: header_env.clone(),
         episodes,
         mean_return,
         std_return,
         mean_cost,
         std_cost,
-        normalized_return: refs.normalized_return(&header.env, mean_return),
+        normalized_return: refs.normalized_return(&header_env, mean_return),
         cost_limit,
         normalized_cost: cost_limit.map(|k| normalized_cost(mean_cost, k)),
     })
 }
 
 pub fn run_eval(registry: &Registry, a: EvalArgs) -> Result<()> {
-    let s = evaluate(registry, &a.policy, a.episodes, a.seed, a.cost_limit, a.threads)?;
+    let s = evaluate_in(registry, &a.policy, a.env.as_deref(), a.episodes, a.seed, a.cost_limit, a.threads)?;
     if a.json {
         println!("{}", serde_json::to_string(&s).map_err(|e| Error::Invalid(e.to_string()))?);
     } else {
