@@ -9,6 +9,7 @@ use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset};
 use crate::envs::Registry;
 use crate::error::{Error, Result};
+use crate::evaluation::plots::{PlotPoint, reward_cost_svg};
 use crate::evaluation::{ReferenceScores, normalized_cost};
 use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout};
@@ -89,6 +90,8 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     }
     let refs = ReferenceScores::embedded()?;
     let mut rows: Vec<[String; 8]> = Vec::new();
+    let mut points: Vec<PlotPoint> = Vec::new();
+    let mut any_limit = false;
     for recipe_name in &suite.recipes {
         let recipe = load_recipe(recipe_name, base.as_deref())?;
         if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
@@ -106,9 +109,14 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         };
         let env = dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone());
         let kappa = suite.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-        let row = |policy: String, rets: &[f64], costs: &[f64]| -> [String; 8] {
-            let (r, rs) = mean_std(rets.iter().copied());
-            let (c, cs) = mean_std(costs.iter().copied());
+        // `spread`: (return std, cost std) to show instead of the spread of `rets`/`costs` (a
+        // single seed's spread over its evaluation episodes).
+        let row = |policy: String, rets: &[f64], costs: &[f64], spread: Option<(f64, f64)>| -> [String; 8] {
+            let (r, mut rs) = mean_std(rets.iter().copied());
+            let (c, mut cs) = mean_std(costs.iter().copied());
+            if let Some((a, b)) = spread {
+                (rs, cs) = (a, b);
+            }
             let nr = refs.normalized_return(&env, r).map_or("—".into(), |v| format!("{v:.1}"));
             let nc = kappa.map(|k| normalized_cost(c, k));
             [
@@ -127,17 +135,19 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             "dataset (behaviour)".into(),
             &behaviour.iter().map(|e| e.ret()).collect::<Vec<_>>(),
             &behaviour.iter().map(|e| e.cost()).collect::<Vec<_>>(),
+            None,
         ));
         let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, suite.eval_episodes, 2_000_000, 0)?;
         rows.push(row(
             "random".into(),
             &rand_eps.iter().map(|e| e.ret).collect::<Vec<_>>(),
             &rand_eps.iter().map(|e| e.cost).collect::<Vec<_>>(),
+            None,
         ));
         for algo in &suite.algorithms {
             let algo_enum =
                 OfflineAlgo::parse(algo).map_err(|e| Error::Invalid(format!("suite {}: {e}", suite.name)))?;
-            let (mut rets, mut costs) = (Vec::new(), Vec::new());
+            let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
             for &seed in &suite.seeds {
                 let out = a.out.join("runs").join(format!("{algo}-{}-s{seed}", recipe.name));
                 if !out.join("final").join("policy.json").exists() {
@@ -164,8 +174,22 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
                 rets.push(s.mean_return);
                 costs.push(s.mean_cost);
+                spread = Some((s.std_return, s.std_cost));
             }
-            rows.push(row(format!("{algo} ({} seeds)", suite.seeds.len()), &rets, &costs));
+            let label = match suite.seeds.len() {
+                1 => format!("{algo} (1 seed)"),
+                n => format!("{algo} ({n} seeds)"),
+            };
+            rows.push(row(label, &rets, &costs, if rets.len() == 1 { spread } else { None }));
+            let (r, _) = mean_std(rets.iter().copied());
+            let (c, _) = mean_std(costs.iter().copied());
+            any_limit |= kappa.is_some();
+            points.push(PlotPoint {
+                algorithm: algo.clone(),
+                dataset: recipe.name.clone(),
+                cost: kappa.map_or(c, |k| normalized_cost(c, k)),
+                ret: refs.normalized_return(&env, r).unwrap_or(r),
+            });
         }
     }
     let header = ["dataset", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
@@ -178,9 +202,15 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     }
     datasets::write_atomic(&a.out.join("results.md"), md.as_bytes())?;
     datasets::write_atomic(&a.out.join("results.csv"), csv.as_bytes())?;
+    if !points.is_empty() {
+        let x = if any_limit { "normalized cost (C / κ)" } else { "episode cost" };
+        let svg =
+            reward_cost_svg(&format!("offsafe bench `{}`", suite.name), x, "normalized return", &points, any_limit)?;
+        datasets::write_atomic(&a.out.join("results.svg"), svg.as_bytes())?;
+    }
     println!("{md}");
     println!(
-        "wrote {} and results.csv; returns and costs are means over evaluation episodes (± over seeds or episodes); normalized return uses datasets/reference_scores.toml, normalized cost (C+ε)/(κ+ε)",
+        "wrote {}, results.csv and results.svg; returns and costs are means over evaluation episodes (± over seeds; over episodes for one seed, the dataset and random rows); normalized return uses datasets/reference_scores.toml, normalized cost (C+ε)/(κ+ε)",
         a.out.join("results.md").display()
     );
     Ok(())

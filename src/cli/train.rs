@@ -105,8 +105,22 @@ pub fn build(
     steps: u64,
     cost_limit: Option<f64>,
 ) -> Result<(Box<dyn OfflineAlgorithm>, OfflineData, String)> {
-    fn used<T: serde::Serialize>(cfg: &T) -> String {
-        toml::to_string(cfg).unwrap_or_default()
+    /// Reads the config, builds the dataset view it asks for, then the algorithm.
+    fn make<C, A>(
+        config: &Option<PathBuf>,
+        flat: &Flat,
+        normalize: impl Fn(&C) -> bool,
+        ctor: impl FnOnce(&OfflineData, C) -> Result<A>,
+    ) -> Result<(Box<dyn OfflineAlgorithm>, OfflineData, String)>
+    where
+        C: for<'de> serde::Deserialize<'de> + serde::Serialize + Default,
+        A: OfflineAlgorithm + 'static,
+    {
+        let cfg: C = super::read_config(config)?;
+        let used = toml::to_string(&cfg).unwrap_or_default();
+        let data = OfflineData::new(flat, normalize(&cfg));
+        let algo = ctor(&data, cfg)?;
+        Ok((Box::new(algo), data, used))
     }
     let kappa = || {
         cost_limit.ok_or_else(|| {
@@ -116,83 +130,82 @@ pub fn build(
             ))
         })
     };
-    Ok(match algo {
-        OfflineAlgo::Bc | OfflineAlgo::BcSafe => {
-            let cfg: BcConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let keep = if algo == OfflineAlgo::BcSafe {
+    let budget = |gamma: f64, data: &OfflineData| Ok::<_, Error>(Budget::new(kappa()?, gamma, episode_length(data)));
+    match algo {
+        OfflineAlgo::Bc => {
+            make(config, flat, |c: &BcConfig| c.normalize_observations, |d, c| Ok(Bc::new(d, c, seed, None)))
+        }
+        OfflineAlgo::BcSafe => make(
+            config,
+            flat,
+            |c: &BcConfig| c.normalize_observations,
+            |d, c| {
                 let k = kappa()?;
-                let keep = bc::safe_transitions(&data, k);
+                let keep = bc::safe_transitions(d, k);
                 if keep.is_empty() {
                     return Err(Error::Invalid(format!("bc-safe: no trajectory in the dataset has cost ≤ κ = {k}")));
                 }
-                Some(keep)
-            } else {
-                None
-            };
-            let t = used(&cfg);
-            (Box::new(Bc::new(&data, cfg, seed, keep)), data, t)
-        }
+                Ok(Bc::new(d, c, seed, Some(keep)))
+            },
+        ),
         OfflineAlgo::Td3Bc => {
-            let cfg: Td3BcConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let t = used(&cfg);
-            (Box::new(Td3Bc::new(&data, cfg, seed)), data, t)
+            make(config, flat, |c: &Td3BcConfig| c.normalize_observations, |d, c| Ok(Td3Bc::new(d, c, seed)))
         }
         OfflineAlgo::Cql => {
-            let cfg: CqlConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let t = used(&cfg);
-            (Box::new(Cql::new(&data, cfg, seed)), data, t)
+            make(config, flat, |c: &CqlConfig| c.normalize_observations, |d, c| Ok(Cql::new(d, c, seed)))
         }
         OfflineAlgo::Cpql => {
-            let cfg: CpqlConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.cql.normalize_observations);
-            let t = used(&cfg);
-            (Box::new(Cpql::new(&data, cfg, seed)), data, t)
+            make(config, flat, |c: &CpqlConfig| c.cql.normalize_observations, |d, c| Ok(Cpql::new(d, c, seed)))
         }
         OfflineAlgo::Iql => {
-            let cfg: IqlConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let t = used(&cfg);
-            (Box::new(Iql::new(&data, cfg, seed, steps)), data, t)
+            make(config, flat, |c: &IqlConfig| c.normalize_observations, |d, c| Ok(Iql::new(d, c, seed, steps)))
         }
-        OfflineAlgo::BcqLag => {
-            let cfg: BcqLagConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
-            let t = used(&cfg);
-            (Box::new(BcqLag::new(&data, cfg, seed, budget)), data, t)
-        }
-        OfflineAlgo::Cpq => {
-            let cfg: CpqConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
-            let t = used(&cfg);
-            (Box::new(Cpq::new(&data, cfg, seed, budget)), data, t)
-        }
-        OfflineAlgo::Coptidice => {
-            let cfg: CoptiDiceConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
-            let t = used(&cfg);
-            (Box::new(CoptiDice::new(&data, cfg, seed, budget)), data, t)
-        }
-        OfflineAlgo::CCrr => {
-            let cfg: CCrrConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
-            let t = used(&cfg);
-            (Box::new(CCrr::new(&data, cfg, seed, budget)), data, t)
-        }
-        OfflineAlgo::Voce => {
-            let cfg: VoceConfig = super::read_config(config)?;
-            let data = OfflineData::new(flat, cfg.normalize_observations);
-            let budget = Budget::new(kappa()?, cfg.gamma, episode_length(&data));
-            let t = used(&cfg);
-            (Box::new(Voce::new(&data, cfg, seed, budget)), data, t)
-        }
-    })
+        OfflineAlgo::BcqLag => make(
+            config,
+            flat,
+            |c: &BcqLagConfig| c.normalize_observations,
+            |d, c| {
+                let b = budget(c.gamma, d)?;
+                Ok(BcqLag::new(d, c, seed, b))
+            },
+        ),
+        OfflineAlgo::Cpq => make(
+            config,
+            flat,
+            |c: &CpqConfig| c.normalize_observations,
+            |d, c| {
+                let b = budget(c.gamma, d)?;
+                Ok(Cpq::new(d, c, seed, b))
+            },
+        ),
+        OfflineAlgo::Coptidice => make(
+            config,
+            flat,
+            |c: &CoptiDiceConfig| c.normalize_observations,
+            |d, c| {
+                let b = budget(c.gamma, d)?;
+                Ok(CoptiDice::new(d, c, seed, b))
+            },
+        ),
+        OfflineAlgo::CCrr => make(
+            config,
+            flat,
+            |c: &CCrrConfig| c.normalize_observations,
+            |d, c| {
+                let b = budget(c.gamma, d)?;
+                Ok(CCrr::new(d, c, seed, b))
+            },
+        ),
+        OfflineAlgo::Voce => make(
+            config,
+            flat,
+            |c: &VoceConfig| c.normalize_observations,
+            |d, c| {
+                let b = budget(c.gamma, d)?;
+                Ok(Voce::new(d, c, seed, b))
+            },
+        ),
+    }
 }
 
 /// Trains an offline algorithm and returns the final evaluation (return, cost). Writes
