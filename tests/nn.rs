@@ -159,6 +159,12 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         actor: Default::default(),
     };
     offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
+    // The same weights give the same bytes (burn's metadata order varies; we sort it).
+    let first = std::fs::read(dir.join("actor.safetensors")).unwrap();
+    for _ in 0..3 {
+        offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
+        assert_eq!(std::fs::read(dir.join("actor.safetensors")).unwrap(), first);
+    }
     let (h2, loaded) = offsafe::nn::checkpoint::load(&dir).unwrap();
     assert_eq!(h2, header);
     let x = vec![0.1f32, -0.2, 0.3, 0.9, 1.0, 0.0, -1.0, 0.5];

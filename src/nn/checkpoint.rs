@@ -55,10 +55,29 @@ pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()
     }
     .map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
     let bytes = store.get_bytes().map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
+    let bytes = canonical_safetensors(&bytes)?;
     crate::datasets::write_atomic(&dir.join("actor.safetensors"), &bytes)?;
     let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
     crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
     Ok(())
+}
+
+/// Rewrites a safetensors file's JSON header with sorted keys (burn writes its metadata from a
+/// hash map, in a different order each process), so the same weights give the same bytes.
+/// The header stays padded to 8 bytes; tensor offsets are relative to the data and unchanged.
+fn canonical_safetensors(bytes: &[u8]) -> Result<Vec<u8>> {
+    let bad = || Error::Invalid("burn wrote a malformed safetensors buffer".into());
+    let n = u64::from_le_bytes(bytes.get(..8).ok_or_else(bad)?.try_into().map_err(|_| bad())?) as usize;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n).ok_or_else(bad)?).map_err(|_| bad())?;
+    let mut text = serde_json::to_vec(&header).map_err(|_| bad())?;
+    while text.len() % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(bytes.len());
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
 
 pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
