@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::offline::{
-    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, mse, normal, repeat_rows, scalar,
+    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, repeat_rows, scalar, sum_mse,
 };
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, BcqActor, Mlp, QEnsemble, Vae, base_device, tensor2, train_device};
@@ -178,9 +178,6 @@ impl OfflineAlgorithm for BcqLag {
         let cost_mask = if self.cfg.cost_without_done_mask { tb.not_done.ones_like() } else { tb.not_done };
         let yc = tb.costs + cost_mask * self.backup(&self.cost_target, next_rep, a_next, bsz) * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
-        let sum_mse = |qs: Vec<Tensor<2>>, y: &Tensor<2>| {
-            qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("members")
-        };
         let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
         let critic_loss = scalar(loss.clone());
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);

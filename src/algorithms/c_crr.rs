@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::ScalarAdam;
-use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, mse, normal, repeat_rows, scalar};
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, repeat_rows, scalar, sum_mse};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
 
@@ -128,13 +128,10 @@ impl OfflineAlgorithm for CCrr {
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
         let b = data.batch(&idx, rs, cs, dt, &device);
-        let twin = |qs: Vec<burn::tensor::Tensor<2>>, y: &burn::tensor::Tensor<2>| {
-            qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("twin")
-        };
-        let loss = twin(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
+        let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
         let critic_loss = scalar(loss.clone());
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
-        let loss = twin(self.cost_critic.forward(b.obs.clone(), b.actions.clone()), &yc);
+        let loss = sum_mse(self.cost_critic.forward(b.obs.clone(), b.actions.clone()), &yc);
         let cost_loss = scalar(loss.clone());
         self.cost_critic = descend(&mut self.cost_opt, self.cfg.critic_lr, self.cost_critic.clone(), loss, None);
 

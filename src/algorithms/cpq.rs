@@ -19,7 +19,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, mse, normal, repeat_rows, scalar};
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, repeat_rows, scalar, sum_mse};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
 
@@ -152,13 +152,7 @@ impl OfflineAlgorithm for Cpq {
         let yc = tb.costs + tb.not_done * qc_next * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
-        let loss = self
-            .critic
-            .forward(b.obs.clone(), b.actions.clone())
-            .into_iter()
-            .map(|q| mse(q, y.clone()))
-            .reduce(|a, b| a + b)
-            .expect("twin");
+        let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
         let critic_loss = scalar(loss.clone());
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
 
@@ -174,7 +168,7 @@ impl OfflineAlgorithm for Cpq {
         let c_ood = self.cfg.qc_scalar as f32 * thr;
         let alpha = self.log_alpha.exp() as f32;
         let qcs = self.cost_critic.forward(b.obs.clone(), b.actions.clone());
-        let mut loss = qcs.into_iter().map(|q| mse(q, yc.clone())).reduce(|a, b| a + b).expect("twin");
+        let mut loss = sum_mse(qcs, &yc);
         let q_ood_value = if self.cfg.faithful_osrl {
             // No gradient: the term is a constant (OSRL's behaviour).
             scalar((self.cost_target.min(obs_rep_base, a_k) * ood_base).mean())

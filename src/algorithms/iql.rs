@@ -18,7 +18,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, mse, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, host, scalar, sum_mse};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, Mlp, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
 
@@ -129,7 +129,7 @@ impl OfflineAlgorithm for Iql {
 
         // Q onto r + γ V(s').
         let qs = self.critic.forward(b.obs.clone(), b.actions.clone());
-        let q_loss = qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("twin") * 0.5;
+        let q_loss = sum_mse(qs, &y) * 0.5;
         let q_loss_value = scalar(q_loss.clone());
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), q_loss, None);
         self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), self.cfg.tau as f32);

@@ -210,6 +210,11 @@ pub fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {
     (a - b).powi_scalar(2).mean()
 }
 
+/// Σ_j mean (Q_j − y)² over an ensemble's outputs (no ½).
+pub fn sum_mse(qs: Vec<Tensor<2>>, y: &Tensor<2>) -> Tensor<1> {
+    qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("at least one member")
+}
+
 /// One Adam step on `module` from the gradients of `loss`, optionally clipping their global norm.
 pub fn descend<M: Module>(
     opt: &mut ModuleOptimizer,

@@ -16,7 +16,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, mse, normal, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, normal, scalar, sum_mse};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
 
@@ -106,7 +106,7 @@ impl OfflineAlgorithm for Td3Bc {
 
         let b = data.batch(&idx, self.cfg.reward_scale, 1.0, false, &device);
         let qs = self.critic.forward(b.obs.clone(), b.actions.clone());
-        let loss = qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("twin");
+        let loss = sum_mse(qs, &y);
         let critic_loss = scalar(loss.clone());
         self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
 
