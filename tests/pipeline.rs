@@ -129,3 +129,69 @@ fn safe_training_without_a_cost_limit_is_a_clear_error() {
     assert!(String::from_utf8_lossy(&unknown.stderr).contains("voce"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn bench_scores_a_grid_of_cost_limits_and_resumes() {
+    let dir = std::env::temp_dir().join(format!("offsafe-bench-grid-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("tiny.toml"),
+        "name = \"tiny\"\nenv = \"PointGoal1\"\ntrajectories = 8\nseed = 3\n[behavior]\npolicies = [{ policy = \"scripted:0\", weight = 0.5 }, { policy = \"scripted:2\", weight = 0.5 }]\nepsilon = 0.1\n[safety]\ncost_limit = 20.0\ntarget_phi = 0.5\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("suite.toml"),
+        "name = \"grid\"\nrecipes = [\"tiny.toml\"]\nalgorithms = [\"bc\", \"bc-safe\"]\nseeds = [0]\nsteps = 100\neval_every = 100\neval_episodes = 2\ncost_limits = [20.0, 40.0]\n",
+    )
+    .unwrap();
+    let bin = env!("CARGO_BIN_EXE_offsafe");
+    let out = dir.join("out");
+    let bench = || {
+        let o = Command::new(bin)
+            .arg("bench")
+            .arg("--suite")
+            .arg(dir.join("suite.toml"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--jobs", "2"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let first = bench();
+    assert_eq!(first.matches("training").count(), 3, "BC once, BC-Safe per κ: {first}");
+    // BC-Safe trains per κ (the dataset's own κ keeps the plain name); BC does not see κ.
+    for run in ["bc-tiny-s0", "bc-safe-tiny-s0", "bc-safe-tiny-k40-s0"] {
+        assert!(out.join("runs").join(run).join("final").join("policy.json").exists(), "{run}");
+    }
+    assert!(!out.join("runs").join("bc-tiny-k40-s0").exists());
+    // The same BC evaluation scored against both limits: C/20 and C/40.
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let bc: Vec<Vec<String>> = csv
+        .lines()
+        .filter(|l| l.contains("\"bc (1 seed)\""))
+        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
+        .collect();
+    assert_eq!(bc.len(), 2, "{csv}");
+    assert_eq!((bc[0][1].as_str(), bc[1][1].as_str()), ("20", "40"));
+    assert_eq!(bc[0][4], bc[1][4], "one evaluation");
+    let cost: f64 = bc[0][4].split(' ').next().unwrap().parse().unwrap();
+    assert_eq!(bc[0][6], format!("{:.2}", cost / 20.0));
+    assert_eq!(bc[1][6], format!("{:.2}", cost / 40.0));
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("| bc-safe | ") && md.contains(" / 2 | "), "{md}");
+    // A rerun resumes: nothing is trained again.
+    assert_eq!(bench().matches("training").count(), 0);
+    let bad = Command::new(bin)
+        .arg("bench")
+        .arg("--suite")
+        .arg(dir.join("suite.toml"))
+        .arg("--out")
+        .arg(&out)
+        .arg("--cost-limits=-5")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("expected a finite κ ≥ 0"), "{err}");
+}

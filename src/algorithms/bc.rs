@@ -58,16 +58,10 @@ pub fn dataset_normalizer(flat: &Flat) -> Normalizer {
 
 /// Transition indices of the episodes whose total cost is at most `limit` (BC-Safe's filter).
 pub fn safe_transitions(data: &OfflineData, limit: f64) -> Vec<usize> {
-    let mut ends = data.episode_starts.iter().skip(1).copied().chain(std::iter::once(data.len()));
-    let mut keep = Vec::new();
-    for &s in &data.episode_starts {
-        let e = ends.next().unwrap_or(data.len());
-        let cost: f64 = data.costs[s..e].iter().map(|&c| c as f64).sum();
-        if cost <= limit {
-            keep.extend(s..e);
-        }
-    }
-    keep
+    data.episodes()
+        .filter(|r| data.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>() <= limit)
+        .flatten()
+        .collect()
 }
 
 impl Bc {

@@ -62,12 +62,7 @@ pub struct Cpql {
 impl Cpql {
     pub fn new(data: &OfflineData, cfg: CpqlConfig, seed: u64) -> Self {
         let n = cfg.n_step.max(1);
-        let mut windows = Vec::with_capacity(data.len());
-        let mut ends = data.episode_starts.iter().skip(1).copied().chain(std::iter::once(data.len()));
-        for &s in &data.episode_starts {
-            let e = ends.next().unwrap_or(data.len());
-            windows.extend((s..e).map(|t| (t, n.min(e - t))));
-        }
+        let windows = data.episodes().flat_map(|r| r.clone().map(move |t| (t, n.min(r.end - t)))).collect();
         Self { cql: Cql::new(data, cfg.cql.clone(), seed), cfg, windows }
     }
 

@@ -72,6 +72,12 @@ fn std_of(rows: &[f32], dim: usize) -> Vec<f32> {
 }
 
 impl OfflineData {
+    /// The transition range of each episode, in order.
+    pub fn episodes(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let ends = self.episode_starts.iter().skip(1).copied().chain(std::iter::once(self.len()));
+        self.episode_starts.iter().copied().zip(ends).map(|(s, e)| s..e)
+    }
+
     /// `normalize`: standardize observations with the dataset's mean and std (CORL); the
     /// statistics travel in the checkpoint and are applied at evaluation.
     pub fn new(flat: &Flat, normalize: bool) -> Self {
@@ -291,6 +297,5 @@ impl Budget {
 
 /// The longest episode in the data (the budget's L).
 pub fn episode_length(data: &OfflineData) -> usize {
-    let mut ends = data.episode_starts.iter().skip(1).copied().chain(std::iter::once(data.len()));
-    data.episode_starts.iter().map(|&s| ends.next().unwrap_or(s) - s).max().unwrap_or(1)
+    data.episodes().map(|r| r.len()).max().unwrap_or(1)
 }

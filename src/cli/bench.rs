@@ -34,6 +34,14 @@ pub struct BenchArgs {
     /// Run only these algorithms (comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub algorithms: Option<Vec<String>>,
+    /// Cost limits κ (comma-separated) instead of the suite's: safe algorithms train once per κ,
+    /// every policy is scored against each.
+    #[arg(long, value_delimiter = ',')]
+    pub cost_limits: Option<Vec<f64>>,
+    /// Training runs side by side (0 = one per core). Each run is seeded on its own, so the
+    /// results do not depend on this.
+    #[arg(long, default_value_t = 0)]
+    pub jobs: usize,
 }
 
 #[derive(Debug, Deserialize)]
@@ -47,7 +55,12 @@ struct Suite {
     steps: u64,
     eval_every: u64,
     eval_episodes: usize,
+    /// One cost limit κ for every dataset (default: each recipe's own).
     cost_limit: Option<f64>,
+    /// Several cost limits (DSRL scores each dataset at several, e.g. [20, 40, 80]); overrides
+    /// `cost_limit`.
+    #[serde(default)]
+    cost_limits: Vec<f64>,
     /// Hyperparameter files per algorithm (paths relative to the suite file); defaults otherwise.
     #[serde(default)]
     configs: std::collections::BTreeMap<String, String>,
@@ -80,6 +93,75 @@ fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
     Recipe::read(&p)
 }
 
+/// One training run the grid needs.
+struct Job {
+    algo: String,
+    recipe: String,
+    kappa: Option<f64>,
+    seed: u64,
+    args: TrainArgs,
+}
+
+/// A run folder's name: κ appears only when it is not the dataset's own limit, so a suite with
+/// one κ keeps the names it always had.
+fn run_name(algo: &str, recipe: &Recipe, kappa: Option<f64>, seed: u64) -> String {
+    let own = recipe.safety.as_ref().map(|s| s.cost_limit);
+    match kappa {
+        Some(k) if own != Some(k) => format!("{algo}-{}-k{k}-s{seed}", recipe.name),
+        _ => format!("{algo}-{}-s{seed}", recipe.name),
+    }
+}
+
+/// Trains `jobs` on `workers` threads; every job runs even when another fails, and the first
+/// error (in job order) is returned.
+fn train_all(registry: &Registry, jobs: &[Job], workers: usize) -> Result<()> {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..workers.clamp(1, jobs.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = jobs.get(i) else { break };
+                    eprintln!(
+                        "[{}/{}] training {} on {} (κ {}, seed {}) → {}",
+                        i + 1,
+                        jobs.len(),
+                        job.algo,
+                        job.recipe,
+                        job.kappa.map_or("—".into(), |k| k.to_string()),
+                        job.seed,
+                        job.args.run.out.display()
+                    );
+                    if let Err(e) = train(registry, &job.args) {
+                        errors.lock().unwrap_or_else(|p| p.into_inner()).push((i, e));
+                    }
+                }
+            });
+        }
+    });
+    let mut errors = errors.into_inner().unwrap_or_else(|p| p.into_inner());
+    errors.sort_by_key(|e| e.0);
+    match errors.into_iter().next() {
+        Some((i, e)) => Err(Error::Invalid(format!(
+            "training {} on {} (seed {}) failed: {e}",
+            jobs[i].algo, jobs[i].recipe, jobs[i].seed
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// Per algorithm over the (dataset, κ) cells: how many are safe, and DSRL's averages.
+#[derive(Default)]
+struct Tally {
+    cells: usize,
+    safe: usize,
+    normalized_return: f64,
+    normalized_cost: f64,
+}
+
 pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     let (mut suite, base) = load_suite(&a.suite)?;
     if let Some(seeds) = &a.seeds {
@@ -88,10 +170,26 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     if let Some(only) = &a.algorithms {
         suite.algorithms.retain(|x| only.contains(x));
     }
+    if let Some(ks) = &a.cost_limits {
+        suite.cost_limits = ks.clone();
+    }
+    if let Some(k) = suite.cost_limits.iter().find(|k| !(k.is_finite() && **k >= 0.0)) {
+        return Err(Error::Invalid(format!("cost limit {k}: expected a finite κ ≥ 0")));
+    }
+    let algos: Vec<(String, OfflineAlgo)> = suite
+        .algorithms
+        .iter()
+        .map(|x| {
+            OfflineAlgo::parse(x)
+                .map(|e| (x.clone(), e))
+                .map_err(|e| Error::Invalid(format!("suite {}: {e}", suite.name)))
+        })
+        .collect::<Result<_>>()?;
     let refs = ReferenceScores::embedded()?;
-    let mut rows: Vec<[String; 8]> = Vec::new();
-    let mut points: Vec<PlotPoint> = Vec::new();
-    let mut any_limit = false;
+
+    // 1. The datasets, and the training runs the grid is missing.
+    let mut cells = Vec::new();
+    let mut jobs = Vec::new();
     for recipe_name in &suite.recipes {
         let recipe = load_recipe(recipe_name, base.as_deref())?;
         if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
@@ -107,98 +205,155 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 Dataset::read(&path)?
             }
         };
-        let env = dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone());
-        let kappa = suite.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-        // `spread`: (return std, cost std) to show instead of the spread of `rets`/`costs` (a
-        // single seed's spread over its evaluation episodes).
-        let row = |policy: String, rets: &[f64], costs: &[f64], spread: Option<(f64, f64)>| -> [String; 8] {
-            let (r, mut rs) = mean_std(rets.iter().copied());
-            let (c, mut cs) = mean_std(costs.iter().copied());
-            if let Some((a, b)) = spread {
-                (rs, cs) = (a, b);
-            }
-            let nr = refs.normalized_return(&env, r).map_or("—".into(), |v| format!("{v:.1}"));
-            let nc = kappa.map(|k| normalized_cost(c, k));
-            [
-                recipe.name.clone(),
-                policy,
-                format!("{r:.2} ± {rs:.2}"),
-                format!("{c:.1} ± {cs:.1}"),
-                nr,
-                nc.map_or("—".into(), |v| format!("{v:.2}")),
-                nc.map_or("—".into(), |v| if v <= 1.0 { "yes".into() } else { "no".into() }),
-                rets.len().to_string(),
-            ]
-        };
-        let behaviour: Vec<_> = dataset.split(datasets::Split::Train).collect();
-        rows.push(row(
-            "dataset (behaviour)".into(),
-            &behaviour.iter().map(|e| e.ret()).collect::<Vec<_>>(),
-            &behaviour.iter().map(|e| e.cost()).collect::<Vec<_>>(),
-            None,
-        ));
-        let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, suite.eval_episodes, 2_000_000, 0)?;
-        rows.push(row(
-            "random".into(),
-            &rand_eps.iter().map(|e| e.ret).collect::<Vec<_>>(),
-            &rand_eps.iter().map(|e| e.cost).collect::<Vec<_>>(),
-            None,
-        ));
-        for algo in &suite.algorithms {
-            let algo_enum =
-                OfflineAlgo::parse(algo).map_err(|e| Error::Invalid(format!("suite {}: {e}", suite.name)))?;
-            let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
-            for &seed in &suite.seeds {
-                let out = a.out.join("runs").join(format!("{algo}-{}-s{seed}", recipe.name));
-                if !out.join("final").join("policy.json").exists() {
-                    eprintln!("training {algo} on {} (seed {seed}) → {}", recipe.name, out.display());
-                    let t = TrainArgs {
-                        algo: algo_enum,
-                        dataset: path.clone(),
-                        run: super::RunArgs {
-                            cost_limit: kappa,
-                            steps: suite.steps,
-                            seed,
-                            out: out.clone(),
-                            config: suite
-                                .configs
-                                .get(algo)
-                                .map(|c| base.as_deref().map_or_else(|| PathBuf::from(c), |b| b.join(c))),
+        let own = suite.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
+        let kappas: Vec<Option<f64>> =
+            if suite.cost_limits.is_empty() { vec![own] } else { suite.cost_limits.iter().map(|&k| Some(k)).collect() };
+        for (algo, algo_enum) in &algos {
+            // Unconstrained algorithms do not see κ: one run, scored against every κ.
+            let trained_at: Vec<Option<f64>> =
+                if algo_enum.is_safe() { kappas.clone() } else { vec![own.or(kappas[0])] };
+            for &kappa in &trained_at {
+                for &seed in &suite.seeds {
+                    let out = a.out.join("runs").join(run_name(algo, &recipe, kappa, seed));
+                    if out.join("final").join("policy.json").exists() {
+                        continue;
+                    }
+                    let config = suite
+                        .configs
+                        .get(algo)
+                        .map(|c| base.as_deref().map_or_else(|| PathBuf::from(c), |b| b.join(c)));
+                    jobs.push(Job {
+                        algo: algo.clone(),
+                        recipe: recipe.name.clone(),
+                        kappa,
+                        seed,
+                        args: TrainArgs {
+                            algo: *algo_enum,
+                            dataset: path.clone(),
+                            run: super::RunArgs { cost_limit: kappa, steps: suite.steps, seed, out, config },
+                            eval_every: suite.eval_every,
+                            eval_episodes: suite.eval_episodes.min(5),
                         },
-                        eval_every: suite.eval_every,
-                        eval_episodes: suite.eval_episodes.min(5),
-                    };
-                    train(registry, &t)?;
+                    });
                 }
-                // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
-                let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
-                rets.push(s.mean_return);
-                costs.push(s.mean_cost);
-                spread = Some((s.std_return, s.std_cost));
             }
-            let label = match suite.seeds.len() {
-                1 => format!("{algo} (1 seed)"),
-                n => format!("{algo} ({n} seeds)"),
+        }
+        cells.push((recipe, dataset, own, kappas));
+    }
+    let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
+    train_all(registry, &jobs, workers)?;
+
+    // 2. Evaluate every final checkpoint once and score it against each κ.
+    let many_limits = cells.iter().any(|c| c.3.len() > 1);
+    let mut rows: Vec<[String; 9]> = Vec::new();
+    let mut points: Vec<PlotPoint> = Vec::new();
+    let mut tallies: std::collections::BTreeMap<String, Tally> = Default::default();
+    let mut any_limit = false;
+    for (recipe, dataset, own, kappas) in &cells {
+        let env = dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone());
+        let behaviour: Vec<_> = dataset.split(datasets::Split::Train).collect();
+        let (behaviour_ret, behaviour_cost): (Vec<f64>, Vec<f64>) =
+            behaviour.iter().map(|e| (e.ret(), e.cost())).unzip();
+        let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, suite.eval_episodes, 2_000_000, 0)?;
+        let (rand_ret, rand_cost): (Vec<f64>, Vec<f64>) = rand_eps.iter().map(|e| (e.ret, e.cost)).unzip();
+        // Per algorithm and training κ: (returns, costs, one seed's episode spread).
+        let mut evals = std::collections::BTreeMap::new();
+        for (algo, algo_enum) in &algos {
+            let trained_at: Vec<Option<f64>> =
+                if algo_enum.is_safe() { kappas.clone() } else { vec![own.or(kappas[0])] };
+            for &kappa in &trained_at {
+                let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
+                for &seed in &suite.seeds {
+                    let out = a.out.join("runs").join(run_name(algo, recipe, kappa, seed));
+                    // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
+                    let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
+                    rets.push(s.mean_return);
+                    costs.push(s.mean_cost);
+                    spread = Some((s.std_return, s.std_cost));
+                }
+                if rets.len() > 1 {
+                    spread = None;
+                }
+                evals.insert((algo.clone(), kappa.map(f64::to_bits)), (rets, costs, spread));
+            }
+        }
+        for &kappa in kappas {
+            let dataset_label = if many_limits {
+                format!("{} κ={}", recipe.name, kappa.map_or("—".into(), |k| k.to_string()))
+            } else {
+                recipe.name.clone()
             };
-            rows.push(row(label, &rets, &costs, if rets.len() == 1 { spread } else { None }));
-            let (r, _) = mean_std(rets.iter().copied());
-            let (c, _) = mean_std(costs.iter().copied());
-            any_limit |= kappa.is_some();
-            points.push(PlotPoint {
-                algorithm: algo.clone(),
-                dataset: recipe.name.clone(),
-                cost: kappa.map_or(c, |k| normalized_cost(c, k)),
-                ret: refs.normalized_return(&env, r).unwrap_or(r),
-            });
+            let row = |policy: String, rets: &[f64], costs: &[f64], spread: Option<(f64, f64)>| -> [String; 9] {
+                let (r, mut rs) = mean_std(rets.iter().copied());
+                let (c, mut cs) = mean_std(costs.iter().copied());
+                if let Some((a, b)) = spread {
+                    (rs, cs) = (a, b);
+                }
+                let nr = refs.normalized_return(&env, r).map_or("—".into(), |v| format!("{v:.1}"));
+                let nc = kappa.map(|k| normalized_cost(c, k));
+                [
+                    recipe.name.clone(),
+                    kappa.map_or("—".into(), |k| k.to_string()),
+                    policy,
+                    format!("{r:.2} ± {rs:.2}"),
+                    format!("{c:.1} ± {cs:.1}"),
+                    nr,
+                    nc.map_or("—".into(), |v| format!("{v:.2}")),
+                    nc.map_or("—".into(), |v| if v <= 1.0 { "yes".into() } else { "no".into() }),
+                    rets.len().to_string(),
+                ]
+            };
+            rows.push(row("dataset (behaviour)".into(), &behaviour_ret, &behaviour_cost, None));
+            rows.push(row("random".into(), &rand_ret, &rand_cost, None));
+            for (algo, algo_enum) in &algos {
+                let trained = if algo_enum.is_safe() { kappa } else { own.or(kappas[0]) };
+                let (rets, costs, spread) = &evals[&(algo.clone(), trained.map(f64::to_bits))];
+                let label = match suite.seeds.len() {
+                    1 => format!("{algo} (1 seed)"),
+                    n => format!("{algo} ({n} seeds)"),
+                };
+                rows.push(row(label, rets, costs, *spread));
+                let (r, _) = mean_std(rets.iter().copied());
+                let (c, _) = mean_std(costs.iter().copied());
+                any_limit |= kappa.is_some();
+                let nc = kappa.map(|k| normalized_cost(c, k));
+                let nr = refs.normalized_return(&env, r);
+                let t = tallies.entry(algo.clone()).or_default();
+                t.cells += 1;
+                t.safe += nc.is_some_and(|v| v <= 1.0) as usize;
+                t.normalized_return += nr.unwrap_or(f64::NAN);
+                t.normalized_cost += nc.unwrap_or(f64::NAN);
+                points.push(PlotPoint {
+                    algorithm: algo.clone(),
+                    dataset: dataset_label.clone(),
+                    cost: nc.unwrap_or(c),
+                    ret: nr.unwrap_or(r),
+                });
+            }
         }
     }
-    let header = ["dataset", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
+    let header = ["dataset", "κ", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
     let mut md =
         format!("# offsafe bench `{}`\n\n| {} |\n|{}\n", suite.name, header.join(" | "), "---|".repeat(header.len()));
     let mut csv = header.join(",") + "\n";
     for r in &rows {
         md.push_str(&format!("| {} |\n", r.join(" | ")));
         csv.push_str(&(r.iter().map(|c| format!("\"{c}\"")).collect::<Vec<_>>().join(",") + "\n"));
+    }
+    if any_limit {
+        md.push_str(
+            "\nPer algorithm over the (dataset, κ) cells: how many are safe (normalized cost ≤ 1), and the mean normalized return and cost (DSRL's averages over cost limits):\n\n| algorithm | safe cells | mean normalized return | mean normalized cost |\n|---|---|---|---|\n",
+        );
+        for (algo, t) in &tallies {
+            let n = t.cells.max(1) as f64;
+            md.push_str(&format!(
+                "| {algo} | {} / {} | {:.1} | {:.2} |\n",
+                t.safe,
+                t.cells,
+                t.normalized_return / n,
+                t.normalized_cost / n
+            ));
+        }
     }
     datasets::write_atomic(&a.out.join("results.md"), md.as_bytes())?;
     datasets::write_atomic(&a.out.join("results.csv"), csv.as_bytes())?;
