@@ -306,3 +306,47 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
     assert_eq!(c.observation_dim, 18);
     assert!(c.episodes[0].ret() > 1000.0, "the medium SAC policy runs: return {}", c.episodes[0].ret());
 }
+
+#[test]
+fn a_replay_recipe_records_a_training_run_reproducibly() {
+    let config = temp("replay-sac.toml");
+    std::fs::write(
+        &config,
+        "hidden = [32, 32]\nbatch_size = 64\nlearning_starts = 200\neval_every = 300\neval_episodes = 1\n",
+    )
+    .unwrap();
+    let text = |n: usize, until: &str| {
+        format!(
+            "name = \"replay\"\nenv = \"Hopper\"\ntrajectories = {n}\nseed = 5\n[replay]\nalgo = \"sac\"\nconfig = \"{}\"\n{until}",
+            config.display()
+        )
+    };
+    let collect_n =
+        |n: usize, until: &str| collect(registry(), &Recipe::parse("r", &text(n, until)).unwrap(), 0, false).unwrap();
+    let a = collect_n(30, "");
+    assert_eq!(a.episodes.len(), 30);
+    assert_eq!(a.to_bytes().unwrap(), collect_n(30, "").to_bytes().unwrap(), "same recipe, same bytes");
+    // The run learns as it goes: episodes are tagged with the step they began at, in order.
+    let began: Vec<u64> = a.episodes.iter().map(|e| e.policy.trim_start_matches("sac@").parse().unwrap()).collect();
+    assert!(began.windows(2).all(|w| w[0] <= w[1]) && began[0] == 0 && *began.last().unwrap() > 200, "{began:?}");
+    // A smaller size is the same run stopped earlier: a prefix.
+    let b = collect_n(12, "");
+    for (x, y) in b.episodes.iter().zip(&a.episodes) {
+        assert_eq!((&x.actions, &x.observations), (&y.actions, &y.observations));
+    }
+    // `until_return` stops the run at its first evaluation that reaches it (step 300 here).
+    let c = collect_n(1000, "until_return = -1e9\n");
+    assert!(!c.episodes.is_empty() && c.episodes.iter().map(|e| e.len()).sum::<usize>() <= 300);
+    assert!(c.episodes.len() < 1000);
+    // Every episode is seeded on its own, so verify replays it.
+    let path = temp("replay.mcap");
+    datasets::write_atomic(&path, &a.to_bytes().unwrap()).unwrap();
+    let v = verify(&path);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    // Replay and fixed behaviour do not mix; only SAC runs are recorded.
+    let both = text(5, "").replace("[replay]", "[behavior]\npolicies = [{ policy = \"random\" }]\n[replay]");
+    let err = Recipe::parse("r", &both).unwrap_err().to_string();
+    assert!(err.contains("`replay` and `behavior` both given"), "{err}");
+    let err = Recipe::parse("r", &text(5, "").replace("algo = \"sac\"", "algo = \"cql\"")).unwrap_err().to_string();
+    assert!(err.contains("expected \"sac\""), "{err}");
+}

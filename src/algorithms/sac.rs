@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ScalarAdam;
 use super::replay::{Batch, Replay};
+use crate::datasets::Episode;
 use crate::envs::Env;
 use crate::envs::locomotion::standard_normal;
 use crate::envs::vector::VecEnv;
@@ -351,6 +352,52 @@ pub fn train(
     progress: bool,
     env_id: &str,
 ) -> Result<TrainReport> {
+    train_inner(make_env, cfg, steps, seed, out, progress, env_id, None)
+}
+
+/// What a recorded run keeps: D4RL's `medium-replay` is every episode a training run saw.
+pub struct Recorder {
+    /// Stop once this many episodes have ended.
+    pub max_episodes: usize,
+    /// Stop at the first evaluation whose deterministic return reaches this (D4RL: "until the
+    /// policy reaches the medium level").
+    pub until_return: Option<f64>,
+    /// The ended episodes, in the order they ended.
+    pub episodes: Vec<Episode>,
+}
+
+/// Seed of the `k`-th episode a recorded run starts. A recorded run seeds every episode, so
+/// `offsafe dataset verify` can replay each on its own; a plain run lets the env's generator
+/// run on between episodes, so the two are different runs of the same seed.
+fn recorded_episode_seed(seed: u64, k: u64) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(k.wrapping_mul(0xD1B5_4A32_D192_ED03)) ^ 0x0B5E_55ED
+}
+
+/// Trains SAC as [`train`] does and records every episode it collects, until `rec` says stop
+/// (or `steps`).
+pub fn train_recorded(
+    make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
+    cfg: SacConfig,
+    steps: u64,
+    seed: u64,
+    progress: bool,
+    env_id: &str,
+    rec: &mut Recorder,
+) -> Result<TrainReport> {
+    train_inner(make_env, cfg, steps, seed, None, progress, env_id, Some(rec))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_inner(
+    make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
+    cfg: SacConfig,
+    steps: u64,
+    seed: u64,
+    out: Option<&Path>,
+    progress: bool,
+    env_id: &str,
+    mut rec: Option<&mut Recorder>,
+) -> Result<TrainReport> {
     let n_envs = cfg.num_envs.max(1);
     let mut envs = VecEnv::new(n_envs, make_env)?;
     let mut eval_env = make_env()?;
@@ -360,8 +407,19 @@ pub fn train(
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
     let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
-    let seeds: Vec<u64> = (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect();
+    let mut started = 0u64;
+    let seeds: Vec<u64> = if rec.is_some() {
+        (0..n_envs as u64).map(|k| recorded_episode_seed(seed, k)).collect()
+    } else {
+        (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect()
+    };
     let mut obs = envs.reset(&seeds);
+    // The episode each env is in, when recording.
+    let mut current: Vec<Episode> = Vec::new();
+    if rec.is_some() {
+        current = (0..n_envs).map(|i| Episode::start(seeds[i], "sac@0".into(), &obs[i])).collect();
+        started = n_envs as u64;
+    }
     for o in &obs {
         norm.update(o);
     }
@@ -378,6 +436,7 @@ pub fn train(
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let mut step = 0u64;
+    let mut stop = false;
     let mut norm_buf = Vec::new();
     while step < steps {
         // Act in every env.
@@ -399,6 +458,12 @@ pub fn train(
             norm.apply(&obs[i], &mut o);
             norm.apply(&s.observation, &mut no);
             replay.push(&o, &actions[i], s.reward as f32, s.cost as f32, &no, s.terminated);
+            if let Some(e) = current.get_mut(i) {
+                // What the env executed (its clipping), so a replay reproduces the episode.
+                let executed: Vec<f32> =
+                    actions[i].iter().enumerate().map(|(j, a)| a.clamp(space.low[j], space.high[j])).collect();
+                e.push(&executed, &s);
+            }
             ep_ret[i] += s.reward;
             ep_cost[i] += s.cost;
             if s.terminated || s.truncated {
@@ -410,7 +475,18 @@ pub fn train(
                 }
                 ep_ret[i] = 0.0;
                 ep_cost[i] = 0.0;
-                obs[i] = envs.envs[i].reset(None);
+                if let Some(r) = rec.as_deref_mut() {
+                    let next = recorded_episode_seed(seed, started);
+                    started += 1;
+                    obs[i] = envs.envs[i].reset(Some(next));
+                    let new = Episode::start(next, format!("sac@{step}"), &obs[i]);
+                    let mut done = std::mem::replace(&mut current[i], new);
+                    done.index = r.episodes.len() as u32;
+                    done.candidate = done.index as u64;
+                    r.episodes.push(done);
+                } else {
+                    obs[i] = envs.envs[i].reset(None);
+                }
             } else {
                 obs[i] = s.observation;
             }
@@ -440,6 +516,9 @@ pub fn train(
                     actor_loss: last.actor_loss,
                 });
                 bar.set_message(format!("eval return {er:.1} cost {ec:.1}"));
+                if let Some(r) = rec.as_deref_mut() {
+                    r.until_return.is_some_and(|u| er >= u).then(|| stop = true);
+                }
                 if let Some(dir) = out {
                     let feasible = cfg.cost_limit.is_none_or(|l| ec <= l);
                     let better = match best {
@@ -467,11 +546,20 @@ pub fn train(
                     write_curve(dir, &curve)?;
                 }
             }
-            if step >= steps {
+            if let Some(r) = rec.as_deref() {
+                stop |= r.episodes.len() >= r.max_episodes;
+            }
+            if step >= steps || stop {
                 break;
             }
         }
         bar.set_position(step.min(steps));
+        if stop {
+            break;
+        }
+    }
+    if let Some(r) = rec.as_deref_mut() {
+        r.episodes.truncate(r.max_episodes);
     }
     bar.finish_and_clear();
     if let Some(dir) = out {

@@ -102,20 +102,7 @@ fn run_candidate(
     let space: BoxSpace = env.action_space().clone();
     let (mut recorder, mut recorded) = EpisodeVariant::reset(env, variant, seed)?;
     policy.reset(seed);
-    let mut e = Episode {
-        index: 0,
-        split,
-        candidate,
-        seed,
-        policy: spec.to_string(),
-        observations: Vec::with_capacity(1001 * recorded.len()),
-        actions: Vec::new(),
-        rewards: Vec::new(),
-        costs: Vec::new(),
-        terminals: Vec::new(),
-        timeouts: Vec::new(),
-    };
-    e.observations.extend_from_slice(&recorded);
+    let mut e = Episode { split, candidate, ..Episode::start(seed, spec.to_string(), &recorded) };
     loop {
         let mut action = if epsilon > 0.0 && rng.random::<f64>() < epsilon {
             (0..space.dim()).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()
@@ -132,14 +119,10 @@ fn run_candidate(
         for (i, a) in action.iter_mut().enumerate() {
             *a = a.clamp(space.low[i], space.high[i]);
         }
-        let s = env.step(&action)?;
-        e.actions.extend_from_slice(&action);
-        e.rewards.push(s.reward as f32);
-        e.costs.push(s.cost as f32);
-        e.terminals.push(s.terminated as u8);
-        e.timeouts.push(s.truncated as u8);
-        recorded = recorder.record(s.observation);
-        e.observations.extend_from_slice(&recorded);
+        let mut s = env.step(&action)?;
+        recorded = recorder.record(std::mem::take(&mut s.observation));
+        s.observation = recorded.clone();
+        e.push(&action, &s);
         if s.terminated || s.truncated {
             return Ok(e);
         }
@@ -164,6 +147,9 @@ impl Collection {
 /// the thread count.
 pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: bool) -> Result<Collection> {
     let options = EnvOptions { include_x_position: recipe.include_x_position };
+    if let Some(r) = &recipe.replay {
+        return collect_replay(registry, recipe, r, options, progress);
+    }
     let probe = registry.make_with(&recipe.env, options)?;
     let policies = recipe.policies()?;
     for (p, _) in &policies {
@@ -287,6 +273,26 @@ pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: b
     }
     bar.finish_and_clear();
 
+    let behavior =
+        recipe.behavior.policies.iter().map(|p| format!("{}×{}", p.policy, p.weight)).collect::<Vec<_>>().join(" + ");
+    let drawn = drawn.values().map(|v| v.to_string()).collect::<Vec<_>>().join(",");
+    let metadata = metadata(registry, recipe, &env_id, od, ad, &episodes, behavior, drawn)?;
+    Ok(Collection { metadata, observation_dim: od, action_dim: ad, episodes })
+}
+
+/// The dataset's metadata record: identity (recipe, versions, definition hash), shapes, counts
+/// and the behaviour's scores.
+#[allow(clippy::too_many_arguments)]
+fn metadata(
+    registry: &Registry,
+    recipe: &Recipe,
+    env_id: &str,
+    od: usize,
+    ad: usize,
+    episodes: &[Episode],
+    behavior: String,
+    drawn: String,
+) -> Result<BTreeMap<String, String>> {
     let train: Vec<&Episode> = episodes.iter().filter(|e| e.split == Split::Train).collect();
     let transitions: usize = episodes.iter().map(|e| e.len()).sum();
     let mean = |f: &dyn Fn(&Episode) -> f64| train.iter().map(|e| f(e)).sum::<f64>() / train.len().max(1) as f64;
@@ -297,23 +303,20 @@ pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: b
     put("format_version", FORMAT_VERSION.into());
     put("offsafe_version", env!("CARGO_PKG_VERSION").into());
     put("name", recipe.name.clone());
-    put("env", env_id);
+    put("env", env_id.to_string());
     put("env_definition_sha256", registry.definition_hash(&recipe.env)?);
     put("recipe", recipe.canonical());
     put("observation_dim", od.to_string());
     put("action_dim", ad.to_string());
     put("episodes", episodes.len().to_string());
-    put("train_episodes", recipe.trajectories.to_string());
-    put("validation_episodes", recipe.validation_trajectories.to_string());
+    put("train_episodes", train.len().to_string());
+    put("validation_episodes", (episodes.len() - train.len()).to_string());
     put("transitions", transitions.to_string());
-    put(
-        "behavior",
-        recipe.behavior.policies.iter().map(|p| format!("{}×{}", p.policy, p.weight)).collect::<Vec<_>>().join(" + "),
-    );
+    put("behavior", behavior);
     put("epsilon", recipe.behavior.epsilon.to_string());
     put("action_noise", recipe.variant.action_noise.to_string());
     put("observation_noise", recipe.variant.observation_noise.to_string());
-    put("candidates_drawn", drawn.values().map(|v| v.to_string()).collect::<Vec<_>>().join(","));
+    put("candidates_drawn", drawn);
     put("mean_return", format!("{:.6}", mean(&|e| e.ret())));
     put("mean_cost", format!("{:.6}", mean(&|e| e.cost())));
     if let Some(s) = &recipe.safety {
@@ -322,5 +325,43 @@ pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: b
         put("target_phi", s.target_phi.to_string());
         put("achieved_phi", format!("{:.6}", safe as f64 / train.len().max(1) as f64));
     }
-    Ok(Collection { metadata: m, observation_dim: od, action_dim: ad, episodes })
+    Ok(m)
+}
+
+/// A `replay` recipe: trains SAC on the env from the recipe's seed and keeps every episode it
+/// collected, in order (D4RL's `medium-replay`). Training is deterministic, so the same recipe
+/// gives the same file.
+fn collect_replay(
+    registry: &Registry,
+    recipe: &Recipe,
+    r: &super::recipe::ReplaySource,
+    options: EnvOptions,
+    progress: bool,
+) -> Result<Collection> {
+    use crate::algorithms::sac::{self, Recorder, SacConfig};
+    let cfg: SacConfig = match &r.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.clone(), source: e })?;
+            toml::from_str(&text).map_err(|e| Error::definition(p, e.to_string().trim_end().to_string()))?
+        }
+        None => SacConfig::default(),
+    };
+    let make = || registry.make_with(&recipe.env, options);
+    let probe = make()?;
+    let (od, ad) = (probe.observation_space().dim(), probe.action_space().dim());
+    let env_id = probe.spec().id.clone();
+    let max_steps = recipe.trajectories as u64 * probe.spec().max_episode_steps as u64;
+    let mut rec = Recorder { max_episodes: recipe.trajectories, until_return: r.until_return, episodes: Vec::new() };
+    let report = sac::train_recorded(&make, cfg, max_steps, recipe.seed, progress, &env_id, &mut rec)?;
+    if rec.episodes.is_empty() {
+        return Err(Error::Dataset(format!(
+            "replay recipe {}: the run ended before its first episode did (raise `trajectories`)",
+            recipe.name
+        )));
+    }
+    let last = report.curve.last().map_or("—".into(), |c| format!("{:.1} at step {}", c.eval_return, c.step));
+    let behavior = format!("sac training run from step 0 (seed {}), last evaluation {last}", recipe.seed);
+    let drawn = rec.episodes.len().to_string();
+    let metadata = metadata(registry, recipe, &env_id, od, ad, &rec.episodes, behavior, drawn)?;
+    Ok(Collection { metadata, observation_dim: od, action_dim: ad, episodes: rec.episodes })
 }

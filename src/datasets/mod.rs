@@ -53,6 +53,33 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// A train-split episode that starts at `observation` (reset with `seed`).
+    pub fn start(seed: u64, policy: String, observation: &[f32]) -> Self {
+        Self {
+            index: 0,
+            split: Split::Train,
+            candidate: 0,
+            seed,
+            policy,
+            observations: observation.to_vec(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            costs: Vec::new(),
+            terminals: Vec::new(),
+            timeouts: Vec::new(),
+        }
+    }
+
+    /// Appends one step: the action taken and what the env returned.
+    pub fn push(&mut self, action: &[f32], s: &crate::envs::Step) {
+        self.actions.extend_from_slice(action);
+        self.rewards.push(s.reward as f32);
+        self.costs.push(s.cost as f32);
+        self.terminals.push(s.terminated as u8);
+        self.timeouts.push(s.truncated as u8);
+        self.observations.extend_from_slice(&s.observation);
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }

@@ -17,7 +17,12 @@ pub struct Recipe {
     #[serde(default)]
     pub validation_trajectories: usize,
     pub seed: u64,
+    /// The behaviour: fixed policies (a mixture), or, with `replay`, none.
+    #[serde(default)]
     pub behavior: Behavior,
+    /// D4RL's `medium-replay`: instead of fixed policies, every episode an online training run
+    /// collects, in order, from its first (random) actions on.
+    pub replay: Option<ReplaySource>,
     pub safety: Option<Safety>,
     #[serde(default)]
     pub variant: Variant,
@@ -26,10 +31,11 @@ pub struct Recipe {
     pub include_x_position: bool,
 }
 
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Behavior {
     /// One policy, or a mixture: each trajectory draws one policy with these weights.
+    #[serde(default)]
     pub policies: Vec<WeightedPolicy>,
     /// ε-random mixing (VOCE): with probability ε a step takes a uniform random action.
     #[serde(default)]
@@ -46,6 +52,21 @@ pub struct WeightedPolicy {
 
 fn one() -> f64 {
     1.0
+}
+
+/// A training run whose episodes are the dataset (`trajectories` of them, or fewer when
+/// `until_return` stops it first).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ReplaySource {
+    /// The online algorithm: `sac`.
+    pub algo: String,
+    /// Its hyperparameters (a SAC TOML, e.g. `datasets/policies/sac-zoo.toml`; relative to the
+    /// working directory, like checkpoint paths); its defaults otherwise.
+    pub config: Option<String>,
+    /// Stop at the first evaluation whose deterministic return reaches this (D4RL: the buffer
+    /// "until the policy reaches the medium level").
+    pub until_return: Option<f64>,
 }
 
 /// φ control (VOCE §4.2): the fraction of trajectories whose episode cost is ≤ κ.
@@ -110,8 +131,25 @@ impl Recipe {
         if self.trajectories == 0 {
             return bad("`trajectories` = 0: expected at least 1".into());
         }
+        if let Some(r) = &self.replay {
+            if r.algo != "sac" {
+                return bad(format!("`replay.algo` = \"{}\": expected \"sac\"", r.algo));
+            }
+            if !self.behavior.policies.is_empty() || self.behavior.epsilon != 0.0 {
+                return bad(
+                    "`replay` and `behavior` both given: a replay dataset's behaviour is the training run".into()
+                );
+            }
+            if self.safety.is_some() || self.validation_trajectories > 0 || self.variant != Variant::default() {
+                return bad("a `replay` recipe takes no `safety`, `validation_trajectories` or `variant`: it keeps every episode the run saw".into());
+            }
+            if r.until_return.is_some_and(|u| !u.is_finite()) {
+                return bad("`replay.until_return` is not finite".into());
+            }
+            return Ok(());
+        }
         if self.behavior.policies.is_empty() {
-            return bad("`behavior.policies` is empty: give at least one { policy = \"…\", weight = … }".into());
+            return bad("`behavior.policies` is empty: give at least one { policy = \"…\", weight = … } (or a `[replay]` training run)".into());
         }
         for (i, p) in self.behavior.policies.iter().enumerate() {
             if let Err(e) = p.policy.parse::<PolicySpec>() {
