@@ -558,7 +558,7 @@ fn train_inner(
             break;
         }
     }
-    if let Some(r) = rec.as_deref_mut() {
+    if let Some(r) = rec {
         r.episodes.truncate(r.max_episodes);
     }
     bar.finish_and_clear();
