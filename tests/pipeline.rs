@@ -166,6 +166,8 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
         assert!(out.join("runs").join(run).join("final").join("policy.json").exists(), "{run}");
     }
     assert!(!out.join("runs").join("bc-tiny-k40-s0").exists());
+    let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.starts_with("trained ")).count(), 3, "{log}");
     // The same BC evaluation scored against both limits: C/20 and C/40.
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let bc: Vec<Vec<String>> = csv

@@ -114,11 +114,24 @@ fn run_name(algo: &str, recipe: &Recipe, kappa: Option<f64>, seed: u64) -> Strin
 
 /// Trains `jobs` on `workers` threads; every job runs even when another fails, and the first
 /// error (in job order) is returned.
-fn train_all(registry: &Registry, jobs: &[Job], workers: usize) -> Result<()> {
+/// Every job's outcome is appended to `log` (`bench.log` under the output folder), so a long
+/// suite says what ran, how long it took and what failed.
+fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> Result<()> {
+    use std::io::Write;
     use std::sync::Mutex;
     use std::sync::atomic::{AtomicUsize, Ordering};
     let next = AtomicUsize::new(0);
     let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
+    if let Some(dir) = log.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
+    }
+    let log = Mutex::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .map_err(|e| Error::Io { path: log.display().to_string(), source: e })?,
+    );
     std::thread::scope(|scope| {
         for _ in 0..workers.clamp(1, jobs.len().max(1)) {
             scope.spawn(|| {
@@ -135,7 +148,24 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize) -> Result<()> {
                         job.seed,
                         job.args.run.out.display()
                     );
-                    if let Err(e) = train(registry, &job.args) {
+                    let start = std::time::Instant::now();
+                    let result = train(registry, &job.args);
+                    let outcome = match &result {
+                        Ok(_) => "trained".to_string(),
+                        Err(e) => format!("FAILED ({e})"),
+                    };
+                    let line = format!(
+                        "{outcome} {} on {} (κ {}, seed {}) in {:.0} s → {}\n",
+                        job.algo,
+                        job.recipe,
+                        job.kappa.map_or("—".into(), |k| k.to_string()),
+                        job.seed,
+                        start.elapsed().as_secs_f64(),
+                        job.args.run.out.display()
+                    );
+                    // A log line that cannot be written is not worth stopping the suite for.
+                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
+                    if let Err(e) = result {
                         errors.lock().unwrap_or_else(|p| p.into_inner()).push((i, e));
                     }
                 }
@@ -241,7 +271,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         cells.push((recipe, dataset, own, kappas));
     }
     let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
-    train_all(registry, &jobs, workers)?;
+    train_all(registry, &jobs, workers, &a.out.join("bench.log"))?;
 
     // 2. Evaluate every final checkpoint once and score it against each κ.
     let many_limits = cells.iter().any(|c| c.3.len() > 1);
