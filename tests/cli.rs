@@ -139,3 +139,19 @@ fn training_commands_reject_bad_input() {
     let (ok, _, err) = offsafe(&["bench", "--suite", "enormous"]);
     assert!(!ok && err.contains("unknown suite") && err.contains("quick"), "{err}");
 }
+
+#[test]
+fn a_closed_pipe_ends_the_output_quietly() {
+    use std::process::Stdio;
+    // `offsafe rollout … | head -0`: the reader is gone before the first line is written.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_offsafe"))
+        .args(["rollout", "--env", "PointGoal1", "--episodes", "3", "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}
