@@ -6,6 +6,10 @@
 
 use std::time::Instant;
 
+// The binary's allocator, so the load is timed as `offsafe` itself would see it.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use offsafe::datasets::collect::collect;
 use offsafe::datasets::recipe::Recipe;
 use offsafe::datasets::{Dataset, Split};
