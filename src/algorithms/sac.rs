@@ -370,7 +370,8 @@ pub struct Recorder {
 /// `offsafe dataset verify` can replay each on its own; a plain run lets the env's generator
 /// run on between episodes, so the two are different runs of the same seed.
 fn recorded_episode_seed(seed: u64, k: u64) -> u64 {
-    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(k.wrapping_mul(0xD1B5_4A32_D192_ED03)) ^ 0x0B5E_55ED
+    use crate::datasets::collect::splitmix64;
+    splitmix64(seed ^ splitmix64(k ^ 0x5AC0_0000_0000))
 }
 
 /// Trains SAC as [`train`] does and records every episode it collects, until `rec` says stop
