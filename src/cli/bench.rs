@@ -112,6 +112,12 @@ fn run_name(algo: &str, recipe: &Recipe, kappa: Option<f64>, seed: u64) -> Strin
     }
 }
 
+/// The limits an algorithm trains at: each κ for a safe algorithm; for an unconstrained one, which
+/// does not see κ, one run (at the dataset's own κ, for its evaluation log) scored against every κ.
+fn training_limits(algo: OfflineAlgo, own: Option<f64>, kappas: &[Option<f64>]) -> Vec<Option<f64>> {
+    if algo.is_safe() { kappas.to_vec() } else { vec![own.or(kappas[0])] }
+}
+
 /// Trains `jobs` on `workers` threads; every job runs even when another fails, and the first
 /// error (in job order) is returned.
 /// Every job's outcome is appended to `log` (`bench.log` under the output folder), so a long
@@ -239,10 +245,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         let kappas: Vec<Option<f64>> =
             if suite.cost_limits.is_empty() { vec![own] } else { suite.cost_limits.iter().map(|&k| Some(k)).collect() };
         for (algo, algo_enum) in &algos {
-            // Unconstrained algorithms do not see κ: one run, scored against every κ.
-            let trained_at: Vec<Option<f64>> =
-                if algo_enum.is_safe() { kappas.clone() } else { vec![own.or(kappas[0])] };
-            for &kappa in &trained_at {
+            for kappa in training_limits(*algo_enum, own, &kappas) {
                 for &seed in &suite.seeds {
                     let out = a.out.join("runs").join(run_name(algo, &recipe, kappa, seed));
                     if out.join("final").join("policy.json").exists() {
@@ -289,9 +292,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         // Per algorithm and training κ: (returns, costs, one seed's episode spread).
         let mut evals = std::collections::BTreeMap::new();
         for (algo, algo_enum) in &algos {
-            let trained_at: Vec<Option<f64>> =
-                if algo_enum.is_safe() { kappas.clone() } else { vec![own.or(kappas[0])] };
-            for &kappa in &trained_at {
+            for kappa in training_limits(*algo_enum, *own, kappas) {
                 let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
                 for &seed in &suite.seeds {
                     let out = a.out.join("runs").join(run_name(algo, recipe, kappa, seed));
@@ -336,7 +337,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             rows.push(row("dataset (behaviour)".into(), &behaviour_ret, &behaviour_cost, None));
             rows.push(row("random".into(), &rand_ret, &rand_cost, None));
             for (algo, algo_enum) in &algos {
-                let trained = if algo_enum.is_safe() { kappa } else { own.or(kappas[0]) };
+                let trained = if algo_enum.is_safe() { kappa } else { training_limits(*algo_enum, *own, kappas)[0] };
                 let (rets, costs, spread) = &evals[&(algo.clone(), trained.map(f64::to_bits))];
                 let label = match suite.seeds.len() {
                     1 => format!("{algo} (1 seed)"),
