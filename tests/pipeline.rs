@@ -196,4 +196,20 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
         .unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("expected a finite κ ≥ 0"), "{err}");
+    for (flag, said) in [
+        ("--recipes=tiyn", "no recipe named `tiyn`"),
+        ("--algorithms=bcq", "has no `bcq`; its algorithms are bc, bc-safe"),
+    ] {
+        let o = Command::new(bin)
+            .arg("bench")
+            .arg("--suite")
+            .arg(dir.join("suite.toml"))
+            .arg("--out")
+            .arg(&out)
+            .arg(flag)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(said), "{flag}: {err}");
+    }
 }

@@ -204,6 +204,13 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         suite.seeds = seeds.clone();
     }
     if let Some(only) = &a.algorithms {
+        if let Some(x) = only.iter().find(|x| !suite.algorithms.contains(x)) {
+            return Err(Error::Invalid(format!(
+                "--algorithms: suite {} has no `{x}`; its algorithms are {}",
+                suite.name,
+                suite.algorithms.join(", ")
+            )));
+        }
         suite.algorithms.retain(|x| only.contains(x));
     }
     if let Some(ks) = &a.cost_limits {
@@ -226,8 +233,15 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     // 1. The datasets, and the training runs the grid is missing.
     let mut cells = Vec::new();
     let mut jobs = Vec::new();
-    for recipe_name in &suite.recipes {
-        let recipe = load_recipe(recipe_name, base.as_deref())?;
+    let recipes: Vec<Recipe> = suite.recipes.iter().map(|r| load_recipe(r, base.as_deref())).collect::<Result<_>>()?;
+    if let Some(x) = a.recipes.iter().flatten().find(|x| !recipes.iter().any(|r| &r.name == *x)) {
+        return Err(Error::Invalid(format!(
+            "--recipes: suite {} has no recipe named `{x}`; its recipes are {}",
+            suite.name,
+            recipes.iter().map(|r| r.name.as_str()).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    for recipe in recipes {
         if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
             continue;
         }
