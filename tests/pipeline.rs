@@ -146,16 +146,19 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     .unwrap();
     let bin = env!("CARGO_BIN_EXE_offsafe");
     let out = dir.join("out");
-    let bench = || {
-        let o = Command::new(bin)
+    let bench_with = |extra: &[&str]| {
+        Command::new(bin)
             .arg("bench")
             .arg("--suite")
             .arg(dir.join("suite.toml"))
             .arg("--out")
             .arg(&out)
-            .args(["--jobs", "2"])
+            .args(extra)
             .output()
-            .unwrap();
+            .unwrap()
+    };
+    let bench = || {
+        let o = bench_with(&["--jobs", "2"]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stderr).to_string()
     };
@@ -185,30 +188,14 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     assert!(md.contains("| bc-safe | ") && md.contains(" / 2 | "), "{md}");
     // A rerun resumes: nothing is trained again.
     assert_eq!(bench().matches("training").count(), 0);
-    let bad = Command::new(bin)
-        .arg("bench")
-        .arg("--suite")
-        .arg(dir.join("suite.toml"))
-        .arg("--out")
-        .arg(&out)
-        .arg("--cost-limits=-5")
-        .output()
-        .unwrap();
+    let bad = bench_with(&["--cost-limits=-5"]);
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("expected a finite κ ≥ 0"), "{err}");
     for (flag, said) in [
         ("--recipes=tiyn", "no recipe named `tiyn`"),
         ("--algorithms=bcq", "has no `bcq`; its algorithms are bc, bc-safe"),
     ] {
-        let o = Command::new(bin)
-            .arg("bench")
-            .arg("--suite")
-            .arg(dir.join("suite.toml"))
-            .arg("--out")
-            .arg(&out)
-            .arg(flag)
-            .output()
-            .unwrap();
+        let o = bench_with(&[flag]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(said), "{flag}: {err}");
     }
