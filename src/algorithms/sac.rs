@@ -408,19 +408,19 @@ fn train_inner(
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
     let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
-    let mut started = 0u64;
     let seeds: Vec<u64> = if rec.is_some() {
         (0..n_envs as u64).map(|k| recorded_episode_seed(seed, k)).collect()
     } else {
         (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect()
     };
     let mut obs = envs.reset(&seeds);
-    // The episode each env is in, when recording.
-    let mut current: Vec<Episode> = Vec::new();
-    if rec.is_some() {
-        current = (0..n_envs).map(|i| Episode::start(seeds[i], "sac@0".into(), &obs[i])).collect();
-        started = n_envs as u64;
-    }
+    // The episode each env is in, and how many episodes have started, when recording.
+    let mut current: Vec<Episode> = if rec.is_some() {
+        (0..n_envs).map(|i| Episode::start(seeds[i], "sac@0".into(), &obs[i])).collect()
+    } else {
+        Vec::new()
+    };
+    let mut started = n_envs as u64;
     for o in &obs {
         norm.update(o);
     }
@@ -517,8 +517,8 @@ fn train_inner(
                     actor_loss: last.actor_loss,
                 });
                 bar.set_message(format!("eval return {er:.1} cost {ec:.1}"));
-                if let Some(r) = rec.as_deref_mut() {
-                    r.until_return.is_some_and(|u| er >= u).then(|| stop = true);
+                if let Some(r) = rec.as_deref() {
+                    stop |= r.until_return.is_some_and(|u| er >= u);
                 }
                 if let Some(dir) = out {
                     let feasible = cfg.cost_limit.is_none_or(|l| ec <= l);
