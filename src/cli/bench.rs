@@ -102,14 +102,18 @@ struct Job {
     args: TrainArgs,
 }
 
-/// A run folder's name: κ appears only when it is not the dataset's own limit, so a suite with
-/// one κ keeps the names it always had.
-fn run_name(algo: &str, recipe: &Recipe, kappa: Option<f64>, seed: u64) -> String {
-    let own = recipe.safety.as_ref().map(|s| s.cost_limit);
+/// A run folder's name: κ appears only when it is not the dataset's own limit (the suite's
+/// `cost_limit`, else the recipe's), so a suite with one κ keeps the names it always had.
+fn run_name(algo: &str, recipe: &Recipe, own: Option<f64>, kappa: Option<f64>, seed: u64) -> String {
     match kappa {
         Some(k) if own != Some(k) => format!("{algo}-{}-k{k}-s{seed}", recipe.name),
         _ => format!("{algo}-{}-s{seed}", recipe.name),
     }
+}
+
+/// κ as the tables print it (— when there is none).
+fn kappa_label(kappa: Option<f64>) -> String {
+    kappa.map_or("—".into(), |k| k.to_string())
 }
 
 /// The limits an algorithm trains at: each κ for a safe algorithm; for an unconstrained one, which
@@ -119,9 +123,8 @@ fn training_limits(algo: OfflineAlgo, own: Option<f64>, kappas: &[Option<f64>]) 
 }
 
 /// Trains `jobs` on `workers` threads; every job runs even when another fails, and the first
-/// error (in job order) is returned.
-/// Every job's outcome is appended to `log` (`bench.log` under the output folder), so a long
-/// suite says what ran, how long it took and what failed.
+/// error (in job order) is returned. Every job's outcome is appended to `log` (`bench.log`
+/// under the output folder), so a long suite says what ran, how long it took and what failed.
 fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> Result<()> {
     use std::io::Write;
     use std::sync::Mutex;
@@ -150,7 +153,7 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                         jobs.len(),
                         job.algo,
                         job.recipe,
-                        job.kappa.map_or("—".into(), |k| k.to_string()),
+                        kappa_label(job.kappa),
                         job.seed,
                         job.args.run.out.display()
                     );
@@ -164,7 +167,7 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                         "{outcome} {} on {} (κ {}, seed {}) in {:.0} s → {}\n",
                         job.algo,
                         job.recipe,
-                        job.kappa.map_or("—".into(), |k| k.to_string()),
+                        kappa_label(job.kappa),
                         job.seed,
                         start.elapsed().as_secs_f64(),
                         job.args.run.out.display()
@@ -261,7 +264,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         for (algo, algo_enum) in &algos {
             for kappa in training_limits(*algo_enum, own, &kappas) {
                 for &seed in &suite.seeds {
-                    let out = a.out.join("runs").join(run_name(algo, &recipe, kappa, seed));
+                    let out = a.out.join("runs").join(run_name(algo, &recipe, own, kappa, seed));
                     if out.join("final").join("policy.json").exists() {
                         continue;
                     }
@@ -309,7 +312,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             for kappa in training_limits(*algo_enum, *own, kappas) {
                 let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
                 for &seed in &suite.seeds {
-                    let out = a.out.join("runs").join(run_name(algo, recipe, kappa, seed));
+                    let out = a.out.join("runs").join(run_name(algo, recipe, *own, kappa, seed));
                     // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
                     let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
                     rets.push(s.mean_return);
@@ -323,11 +326,8 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             }
         }
         for &kappa in kappas {
-            let dataset_label = if many_limits {
-                format!("{} κ={}", recipe.name, kappa.map_or("—".into(), |k| k.to_string()))
-            } else {
-                recipe.name.clone()
-            };
+            let dataset_label =
+                if many_limits { format!("{} κ={}", recipe.name, kappa_label(kappa)) } else { recipe.name.clone() };
             let row = |policy: String, rets: &[f64], costs: &[f64], spread: Option<(f64, f64)>| -> [String; 9] {
                 let (r, mut rs) = mean_std(rets.iter().copied());
                 let (c, mut cs) = mean_std(costs.iter().copied());
@@ -338,7 +338,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 let nc = kappa.map(|k| normalized_cost(c, k));
                 [
                     recipe.name.clone(),
-                    kappa.map_or("—".into(), |k| k.to_string()),
+                    kappa_label(kappa),
                     policy,
                     format!("{r:.2} ± {rs:.2}"),
                     format!("{c:.1} ± {cs:.1}"),
