@@ -16,6 +16,23 @@ pub mod sac;
 pub mod td3_bc;
 pub mod voce;
 
+/// An algorithm's hyperparameters from a TOML file (unknown keys are rejected by each config's
+/// `deny_unknown_fields`), or its defaults without one.
+pub fn read_config<T: for<'de> serde::Deserialize<'de> + Default>(
+    path: Option<&std::path::Path>,
+) -> crate::error::Result<T> {
+    use crate::error::Error;
+    match path {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
+            toml::from_str(&text)
+                .map_err(|e| Error::definition(p.display().to_string(), e.to_string().trim_end().to_string()))
+        }
+        None => Ok(T::default()),
+    }
+}
+
 /// Adam for a handful of host-side scalars (SAC's temperature), so they need no tensors.
 #[derive(Clone, Debug)]
 pub struct ScalarAdam {

@@ -71,20 +71,6 @@ pub struct RunArgs {
     pub config: Option<PathBuf>,
 }
 
-/// An algorithm's hyperparameters from a TOML file (unknown keys rejected), or its defaults.
-fn read_config<T: for<'de> serde::Deserialize<'de> + Default>(path: &Option<PathBuf>) -> Result<T> {
-    match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| crate::error::Error::Io { path: p.display().to_string(), source: e })?;
-            toml::from_str(&text).map_err(|e| {
-                crate::error::Error::definition(p.display().to_string(), e.to_string().trim_end().to_string())
-            })
-        }
-        None => Ok(T::default()),
-    }
-}
-
 pub fn run(cli: Cli) -> Result<()> {
     let registry = match &cli.defs {
         Some(dir) => Registry::with_dir(dir)?,

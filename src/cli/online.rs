@@ -21,7 +21,7 @@ pub struct OnlineArgs {
 }
 
 pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
-    let mut cfg: SacConfig = super::read_config(&a.run.config)?;
+    let mut cfg: SacConfig = crate::algorithms::read_config(a.run.config.as_deref())?;
     match (a.algo, a.run.cost_limit.or(cfg.cost_limit)) {
         (OnlineAlgo::SacLag, None) => {
             return Err(Error::Invalid("--algo sac-lag needs --cost-limit C (the episode cost limit)".into()));

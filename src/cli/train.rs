@@ -116,7 +116,7 @@ pub fn build(
         C: for<'de> serde::Deserialize<'de> + serde::Serialize + Default,
         A: OfflineAlgorithm + 'static,
     {
-        let cfg: C = super::read_config(config)?;
+        let cfg: C = crate::algorithms::read_config(config.as_deref())?;
         let used = toml::to_string(&cfg).unwrap_or_default();
         let data = OfflineData::new(flat, normalize(&cfg));
         let algo = ctor(&data, cfg)?;

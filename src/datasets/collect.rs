@@ -120,9 +120,9 @@ fn run_candidate(
             *a = a.clamp(space.low[i], space.high[i]);
         }
         let mut s = env.step(&action)?;
-        recorded = recorder.record(std::mem::take(&mut s.observation));
-        s.observation = recorded.clone();
+        s.observation = recorder.record(std::mem::take(&mut s.observation));
         e.push(&action, &s);
+        recorded = s.observation;
         if s.terminated || s.truncated {
             return Ok(e);
         }
@@ -339,13 +339,7 @@ fn collect_replay(
     progress: bool,
 ) -> Result<Collection> {
     use crate::algorithms::sac::{self, Recorder, SacConfig};
-    let cfg: SacConfig = match &r.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.clone(), source: e })?;
-            toml::from_str(&text).map_err(|e| Error::definition(p, e.to_string().trim_end().to_string()))?
-        }
-        None => SacConfig::default(),
-    };
+    let cfg: SacConfig = crate::algorithms::read_config(r.config.as_deref().map(std::path::Path::new))?;
     let make = || registry.make_with(&recipe.env, options);
     let probe = make()?;
     let (od, ad) = (probe.observation_space().dim(), probe.action_space().dim());
