@@ -10,9 +10,10 @@ use std::time::Instant;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+use mcap::Compression;
 use offsafe::datasets::collect::collect;
 use offsafe::datasets::recipe::Recipe;
-use offsafe::datasets::{Dataset, Split};
+use offsafe::datasets::{Dataset, Split, to_bytes_with};
 
 fn recipe(n: usize) -> Recipe {
     let text = format!(
@@ -39,24 +40,46 @@ fn main() {
     println!("  2 threads / 1 thread: {:.2}×", rates[1] / rates[0]);
 
     let c = collect(reg, &recipe(1000), 0, false).expect("collects");
-    let t = Instant::now();
-    let bytes = c.to_bytes().expect("serializes");
-    let write = t.elapsed().as_secs_f64();
+    println!("\n1 M transitions ({} episodes, obs 60 float32), per chunk compression:", c.episodes.len());
     let path = std::env::temp_dir().join(format!("offsafe-bench-{}.mcap", std::process::id()));
+    let codecs = [("lz4 (default)", Some(Compression::Lz4)), ("zstd", Some(Compression::Zstd)), ("none", None)];
+    let mut loads = Vec::new();
+    for (name, codec) in codecs {
+        let t = Instant::now();
+        let bytes = to_bytes_with(&c.metadata, c.observation_dim, c.action_dim, &c.episodes, codec).expect("encodes");
+        let encode = t.elapsed().as_secs_f64();
+        offsafe::datasets::write_atomic(&path, &bytes).expect("writes");
+        // Best of three: the first load in a process also pays for mapping fresh pages (slow on
+        // some VMs: first touch of guest memory); later ones reuse the allocator's memory.
+        let mut times = Vec::new();
+        for _ in 0..3 {
+            let t = Instant::now();
+            let (_, flat) = offsafe::datasets::read_flat(&path, Split::Train).expect("reads");
+            times.push(t.elapsed().as_secs_f64());
+            assert_eq!(flat.len(), 1_000_000);
+        }
+        let best = times.iter().copied().fold(f64::INFINITY, f64::min);
+        println!(
+            "  {name:<14} encode {encode:.3} s, file {:>4.0} MB, load into arrays (read_flat) best {best:.3} s (rounds {})",
+            bytes.len() as f64 / 1e6,
+            times.iter().map(|t| format!("{t:.3}")).collect::<Vec<_>>().join(" ")
+        );
+        loads.push(best);
+    }
+    println!("  load zstd / lz4: {:.2}×;  none / lz4: {:.2}×", loads[1] / loads[0], loads[2] / loads[0]);
+    // The episode path (`Dataset::read`, then `flat`), as `dataset info` and `bench` load.
+    let bytes = c.to_bytes().expect("encodes");
     offsafe::datasets::write_atomic(&path, &bytes).expect("writes");
+    drop((c, bytes));
     let t = Instant::now();
     let d = Dataset::read(&path).expect("reads");
     let read = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let flat = d.flat(Split::Train);
     let flatten = t.elapsed().as_secs_f64();
-    println!("\n1 M transitions ({} episodes, obs 60 float32):", d.episodes.len());
-    println!("  encode + zstd:       {write:.3} s");
-    println!("  read into episodes:  {read:.3} s   (file {:.0} MB)", bytes.len() as f64 / 1e6);
-    println!("  flatten to arrays:   {flatten:.3} s   ({} transitions)", flat.len());
+    println!("  via episodes: read {read:.3} s + flatten {flatten:.3} s ({} transitions)", flat.len());
     println!(
-        "  load total:          {:.3} s   (target < 0.3 s; HDF5 uncompressed 0.08 s at 258 MB, gzip HDF5 1.0 s at 109 MB)",
-        read + flatten
+        "  target: load < 0.3 s; HDF5 uncompressed 0.08 s at 258 MB, gzip HDF5 1.0 s at 109 MB (peer-performance.md)"
     );
     let _ = std::fs::remove_file(&path);
     let _ = std::fs::remove_file(offsafe::datasets::manifest_path(&path));

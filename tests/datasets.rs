@@ -134,6 +134,30 @@ fn write_read_round_trip_and_flat_arrays() {
 }
 
 #[test]
+fn loading_straight_into_arrays_equals_flattening_episodes_for_every_codec() {
+    let c = collect(registry(), &recipe("Hopper", 4, None), 0, false).unwrap();
+    let d = Dataset::from_bytes(&c.to_bytes().unwrap()).unwrap();
+    let codecs = [Some(mcap::Compression::Lz4), Some(mcap::Compression::Zstd), None];
+    for codec in codecs {
+        let bytes = datasets::to_bytes_with(&c.metadata, c.observation_dim, c.action_dim, &c.episodes, codec).unwrap();
+        assert_eq!(Dataset::from_bytes(&bytes).unwrap().episodes, c.episodes, "{codec:?}");
+        for split in [Split::Train, Split::Validation] {
+            let (metadata, f) = datasets::reader::flat_from_bytes(&bytes, split).unwrap();
+            assert_eq!(metadata, c.metadata);
+            let n: usize = d.split(split).map(|e| e.len()).sum();
+            assert!(n > 0 && f.len() == n, "{codec:?} {split:?}: {} of {n} transitions", f.len());
+            assert_eq!(f, d.flat(split), "{codec:?} {split:?}");
+        }
+    }
+    // What `offsafe collect` writes is the default codec, and the file path gives the same.
+    let path = temp("hopper-flat.mcap");
+    datasets::write_atomic(&path, &c.to_bytes().unwrap()).unwrap();
+    let (_, f) = datasets::read_flat(&path, Split::Train).unwrap();
+    assert_eq!(f, d.flat(Split::Train));
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
 fn damaged_files_get_clear_errors() {
     let bytes = collect(registry(), &recipe("PointGoal1", 3, None), 0, false).unwrap().to_bytes().unwrap();
     // Cut in half.
@@ -144,6 +168,11 @@ fn damaged_files_get_clear_errors() {
     flipped[bytes.len() / 3] ^= 0x40;
     let Err(err) = Dataset::from_bytes(&flipped) else { panic!("a flipped byte must be detected") };
     assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("corrupt"), "{err}");
+    // The loader that goes straight to arrays refuses both the same way.
+    for damaged in [&bytes[..bytes.len() / 2], &flipped[..]] {
+        let Err(err) = datasets::reader::flat_from_bytes(damaged, Split::Train) else { panic!("must be refused") };
+        assert!(matches!(err, Error::Dataset(_)) && err.to_string().contains("corrupt"), "{err}");
+    }
     // Not an MCAP file at all.
     assert!(Dataset::from_bytes(b"hello").is_err());
     // `verify` catches any change through the manifest, even one the format cannot see.

@@ -14,8 +14,8 @@ use crate::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, episode_
 use crate::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::algorithms::voce::{Voce, VoceConfig};
 use crate::datasets::Flat;
+use crate::datasets::Split;
 use crate::datasets::recipe::Recipe;
-use crate::datasets::{Dataset, Split};
 use crate::envs::Registry;
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
@@ -211,12 +211,11 @@ pub fn build(
 /// Trains an offline algorithm and returns the final evaluation (return, cost). Writes
 /// `config.toml` (the hyperparameters used), `curve.csv`, and `best/` and `final/` checkpoints.
 pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
-    let d = Dataset::read(&a.dataset)?;
-    let recipe = Recipe::parse("the dataset's recipe", d.metadata.get("recipe").map(String::as_str).unwrap_or(""))?;
+    let (metadata, flat) = crate::datasets::read_flat(&a.dataset, Split::Train)?;
+    let recipe = Recipe::parse("the dataset's recipe", metadata.get("recipe").map(String::as_str).unwrap_or(""))?;
     let options = EnvOptions { include_x_position: recipe.include_x_position };
-    let env_id = d.metadata.get("env").cloned().unwrap_or(recipe.env.clone());
+    let env_id = metadata.get("env").cloned().unwrap_or(recipe.env.clone());
     let mut env = registry.make_with(&env_id, options)?;
-    let flat = d.flat(Split::Train);
     if flat.is_empty() {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }

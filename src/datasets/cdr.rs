@@ -114,21 +114,23 @@ impl<'a> Reader<'a> {
         self.align(8);
         Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
     }
-    pub fn string(&mut self, what: &str) -> Result<String> {
+    /// A string, borrowed from the message.
+    pub fn str(&mut self, what: &str) -> Result<&'a str> {
         let n = self.u32(what)? as usize;
         let bytes = self.take(n, what)?;
         let text = bytes.strip_suffix(&[0]).unwrap_or(bytes);
-        String::from_utf8(text.to_vec())
-            .map_err(|_| Error::Dataset(format!("`{what}` is not UTF-8: the file is corrupt")))
+        std::str::from_utf8(text).map_err(|_| Error::Dataset(format!("`{what}` is not UTF-8: the file is corrupt")))
     }
-    pub fn f32s(&mut self, what: &str) -> Result<Vec<f32>> {
+    /// A float32 sequence, borrowed as its little-endian bytes (the message need not be aligned
+    /// in memory, so the floats are decoded where they are copied: see [`extend_f32s`]).
+    pub fn f32_bytes(&mut self, what: &str) -> Result<&'a [u8]> {
         let n = self.u32(what)? as usize;
-        let bytes = self.take(n.checked_mul(4).ok_or_else(|| short(what))?, what)?;
-        Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+        self.take(n.checked_mul(4).ok_or_else(|| short(what))?, what)
     }
-    pub fn u8s(&mut self, what: &str) -> Result<Vec<u8>> {
+    /// A uint8 sequence, borrowed.
+    pub fn u8s(&mut self, what: &str) -> Result<&'a [u8]> {
         let n = self.u32(what)? as usize;
-        Ok(self.take(n, what)?.to_vec())
+        self.take(n, what)
     }
     /// Reads the trailing CRC-32 and checks it against the bytes before it.
     pub fn check_crc(&mut self, what: &str) -> Result<()> {
@@ -140,4 +142,16 @@ impl<'a> Reader<'a> {
         }
         Ok(())
     }
+}
+
+/// Appends little-endian float32 bytes to `out`.
+pub fn extend_f32s(out: &mut Vec<f32>, bytes: &[u8]) {
+    out.extend(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
+}
+
+/// Little-endian float32 bytes as a vector.
+pub fn f32_vec(bytes: &[u8]) -> Vec<f32> {
+    let mut v = Vec::with_capacity(bytes.len() / 4);
+    extend_f32s(&mut v, bytes);
+    v
 }

@@ -1,6 +1,6 @@
 //! Datasets: recipes, collection, the MCAP file format, loading and export.
 //!
-//! File layout (MCAP, zstd chunks, profile `offsafe-dataset`):
+//! File layout (MCAP, lz4 chunks (zstd and uncompressed read too), profile `offsafe-dataset`):
 //! - one Metadata record `offsafe.dataset` with the recipe, the binary version, the env
 //!   definitions' SHA-256, sizes, the achieved φ and the behaviour;
 //! - topic `/episode`, schema `offsafe/msg/Episode` (ros2msg, CDR): one message per episode with
@@ -12,8 +12,11 @@
 pub mod cdr;
 pub mod collect;
 pub mod npz;
+pub mod reader;
 pub mod recipe;
 pub mod sampler;
+
+pub use reader::read_flat;
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -104,7 +107,7 @@ pub struct Dataset {
 }
 
 /// The D4RL/DSRL flat layout: N transitions per key.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Flat {
     pub observation_dim: usize,
     pub action_dim: usize,
@@ -185,75 +188,6 @@ impl Dataset {
             self.split(Split::Train).fold((0, 0), |(s, a), e| (s + (e.cost() <= cost_limit) as usize, a + 1));
         safe as f64 / all.max(1) as f64
     }
-
-    pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
-        Self::from_bytes(&bytes).map_err(|e| match e {
-            Error::Dataset(m) => Error::Dataset(format!("{}: {m}", path.display())),
-            e => e,
-        })
-    }
-
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let corrupt = |what: &str, e: mcap::McapError| {
-            Error::Dataset(format!(
-                "{what} ({e}); the file is truncated or corrupt: regenerate it with `offsafe collect --recipe …`"
-            ))
-        };
-        let summary =
-            mcap::read::Summary::read(bytes).map_err(|e| corrupt("cannot read the MCAP summary", e))?.ok_or_else(
-                || Error::Dataset("the MCAP file has no summary section: it was not finished (truncated?)".into()),
-            )?;
-        let index =
-            summary.metadata_indexes.iter().find(|m| m.name == METADATA_NAME).ok_or_else(|| {
-                Error::Dataset(format!("no `{METADATA_NAME}` metadata record: not an offsafe dataset"))
-            })?;
-        let metadata =
-            mcap::read::metadata(bytes, index).map_err(|e| corrupt("cannot read the dataset metadata", e))?.metadata;
-        match metadata.get("format_version").map(String::as_str) {
-            Some(FORMAT_VERSION) => {}
-            Some(v) => {
-                return Err(Error::Dataset(format!(
-                    "format version {v}; this offsafe reads version {FORMAT_VERSION}: regenerate the file from its recipe"
-                )));
-            }
-            None => return Err(Error::Dataset("metadata has no `format_version`".into())),
-        }
-        let dim = |k: &str| -> Result<usize> {
-            metadata
-                .get(k)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| Error::Dataset(format!("metadata `{k}` missing or not a number")))
-        };
-        let (observation_dim, action_dim) = (dim("observation_dim")?, dim("action_dim")?);
-        // Chunks decompress and decode in parallel (zstd decoding dominates a load).
-        let decode_chunk = |index: &mcap::records::ChunkIndex| -> Result<Vec<(u64, Episode)>> {
-            let mut out = Vec::new();
-            for message in summary.stream_chunk(bytes, index).map_err(|e| corrupt("cannot open a chunk", e))? {
-                let message = message.map_err(|e| corrupt("cannot read an episode", e))?;
-                if message.channel.topic == TOPIC {
-                    out.push((message.log_time, decode_episode(&message.data, observation_dim, action_dim)?));
-                }
-            }
-            Ok(out)
-        };
-        use rayon::prelude::*;
-        let chunks: Vec<Result<Vec<(u64, Episode)>>> = summary.chunk_indexes.par_iter().map(decode_chunk).collect();
-        let mut timed = Vec::new();
-        for c in chunks {
-            timed.extend(c?);
-        }
-        timed.sort_by_key(|(t, _)| *t);
-        let episodes: Vec<Episode> = timed.into_iter().map(|(_, e)| e).collect();
-        let expected = dim("episodes")?;
-        if episodes.len() != expected {
-            return Err(Error::Dataset(format!(
-                "{} episodes found, metadata says {expected}: the file is incomplete",
-                episodes.len()
-            )));
-        }
-        Ok(Self { metadata, observation_dim, action_dim, episodes })
-    }
 }
 
 fn encode_episode(e: &Episode, od: usize, ad: usize) -> Vec<u8> {
@@ -277,54 +211,30 @@ fn encode_episode(e: &Episode, od: usize, ad: usize) -> Vec<u8> {
     w.finish_with_crc()
 }
 
-fn decode_episode(data: &[u8], od: usize, ad: usize) -> Result<Episode> {
-    let mut r = cdr::Reader::new(data)?;
-    let index = r.u32("episode")?;
-    let split = match r.u8("split")? {
-        0 => Split::Train,
-        1 => Split::Validation,
-        s => return Err(Error::Dataset(format!("episode {index}: split {s} is neither 0 (train) nor 1 (validation)"))),
-    };
-    let e = Episode {
-        index,
-        split,
-        candidate: r.u64("candidate")?,
-        seed: r.u64("seed")?,
-        policy: r.string("policy")?,
-        observations: {
-            let (o, a) = (r.u32("observation_dim")? as usize, r.u32("action_dim")? as usize);
-            if (o, a) != (od, ad) {
-                return Err(Error::Dataset(format!("episode {index} has dims {o}/{a}, the file says {od}/{ad}")));
-            }
-            r.f32s("observations")?
-        },
-        actions: r.f32s("actions")?,
-        rewards: r.f32s("rewards")?,
-        costs: r.f32s("costs")?,
-        terminals: r.u8s("terminals")?,
-        timeouts: r.u8s("timeouts")?,
-    };
-    r.check_crc(&format!("episode {index}"))?;
-    let t = e.rewards.len();
-    let ok = e.observations.len() == (t + 1) * od
-        && e.actions.len() == t * ad
-        && e.costs.len() == t
-        && e.terminals.len() == t
-        && e.timeouts.len() == t;
-    if !ok {
-        return Err(Error::Dataset(format!("episode {index}: field lengths disagree with its {t} steps")));
-    }
-    Ok(e)
-}
-
 /// Serializes a dataset to MCAP bytes (deterministic: no clocks, one thread).
 pub fn to_bytes(metadata: &BTreeMap<String, String>, od: usize, ad: usize, episodes: &[Episode]) -> Result<Vec<u8>> {
+    to_bytes_with(metadata, od, ad, episodes, Some(COMPRESSION))
+}
+
+/// Chunk compression of the files `offsafe collect` writes. lz4 over zstd because a load is
+/// bound by decompression: 1 M PointGoal1 transitions load in about half zstd's time from a
+/// file about 10 % larger (`cargo bench --bench datasets` prints both).
+pub const COMPRESSION: mcap::Compression = mcap::Compression::Lz4;
+
+/// [`to_bytes`] with another chunk compression (`None`: uncompressed chunks). Any of them reads back.
+pub fn to_bytes_with(
+    metadata: &BTreeMap<String, String>,
+    od: usize,
+    ad: usize,
+    episodes: &[Episode],
+    compression: Option<mcap::Compression>,
+) -> Result<Vec<u8>> {
     let io = |e: mcap::McapError| Error::Dataset(format!("cannot write MCAP: {e}"));
     let mut cursor = std::io::Cursor::new(Vec::new());
     {
         let mut w = mcap::WriteOptions::new()
             .profile("offsafe-dataset")
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(compression)
             .compression_threads(0)
             .chunk_size(Some(4 << 20))
             .create(&mut cursor)
