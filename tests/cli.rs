@@ -155,3 +155,85 @@ fn a_closed_pipe_ends_the_output_quietly() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn zoo_picks_levels_from_an_online_run_and_records_how() {
+    let dir = std::env::temp_dir().join(format!("offsafe-zoo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("sac.toml");
+    std::fs::write(
+        &cfg,
+        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 150\neval_episodes = 1\n",
+    )
+    .unwrap();
+    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join("Hopper"));
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let (ok, _, err) = offsafe(&[
+        "online",
+        "--algo",
+        "sac",
+        "--env",
+        "Hopper",
+        "--steps",
+        "600",
+        "--seed",
+        "1",
+        "--config",
+        &p(&cfg),
+        "--out",
+        &p(&run),
+    ]);
+    assert!(ok, "{err}");
+    let zoo = |select: &str, levels: &str| {
+        offsafe(&[
+            "zoo",
+            "--run",
+            &p(&run),
+            "--out",
+            &p(&out),
+            "--manifest",
+            &p(&manifest),
+            "--levels",
+            levels,
+            "--episodes",
+            "3",
+            "--select",
+            select,
+            "--command",
+            "offsafe online …",
+        ])
+    };
+    let (ok, _, err) = zoo("evaluation", "low=0.25,expert=1.0");
+    assert!(ok, "{err}");
+    let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    let rows = rows["policy"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(
+        rows.iter().all(|r| r["selected_by"].as_str() == Some("evaluation") && r["episodes"].as_integer() == Some(3))
+    );
+    // By evaluation, the expert is the best of the re-evaluated checkpoints: no other scores more.
+    let expert = rows.iter().find(|r| r["level"].as_str() == Some("expert")).unwrap();
+    let low = rows.iter().find(|r| r["level"].as_str() == Some("low")).unwrap();
+    assert!(expert["mean_return"].as_float().unwrap() >= low["mean_return"].as_float().unwrap());
+    for step in std::fs::read_dir(run.join("checkpoints")).unwrap() {
+        let (ok, json, err) = offsafe(&["eval", "--policy", &p(&step.unwrap().path()), "--episodes", "3", "--json"]);
+        assert!(ok, "{err}");
+        let r: serde_json::Value = serde_json::from_str(json.lines().last().unwrap()).unwrap();
+        assert!(r["mean_return"].as_f64().unwrap() <= expert["mean_return"].as_float().unwrap() + 1e-9, "{r}");
+    }
+    // Re-picking one level by the training curve replaces that row only and says so.
+    let (ok, _, err) = zoo("curve", "low=0.25");
+    assert!(ok, "{err}");
+    let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    let by: Vec<(&str, &str)> = rows["policy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["level"].as_str().unwrap(), r["selected_by"].as_str().unwrap()))
+        .collect();
+    assert_eq!(by, [("low", "curve"), ("expert", "evaluation")]);
+    let (ok, _, err) = zoo("evaluation", "low");
+    assert!(!ok && err.contains("name=fraction"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

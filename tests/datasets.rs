@@ -327,6 +327,18 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         assert_eq!(actual, r["actor_sha256"].as_str().unwrap(), "{}", dir.display());
         assert_eq!(recorded.as_deref(), Some(actual.as_str()));
     }
+    // Within each env the levels rank as their names say (the manifest's 20-episode means).
+    let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();
+    envs.dedup();
+    for env in envs {
+        let mut levels: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| r["env"].as_str() == Some(env))
+            .map(|r| (r["target_fraction"].as_float().unwrap(), r["mean_return"].as_float().unwrap()))
+            .collect();
+        levels.sort_by(|a, b| a.0.total_cmp(&b.0));
+        assert!(levels.windows(2).all(|w| w[0].1 < w[1].1), "{env}: returns by level {levels:?}");
+    }
     // The medium level collects NeoRL-layout data (x included: 18 dims) with the 80/20 rule.
     let mut r = Recipe::read(std::path::Path::new("datasets/neorl/halfcheetah-medium.toml")).unwrap();
     r.trajectories = 1;

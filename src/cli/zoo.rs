@@ -28,6 +28,30 @@ pub struct ZooArgs {
     /// The command that trained the run, recorded so anyone can retrain it.
     #[arg(long)]
     pub command: String,
+    /// What a level is chosen by: `evaluation` re-evaluates every checkpoint over `--episodes`
+    /// episodes and picks by those means; `curve` picks by the run's own (shorter) periodic
+    /// evaluations, which is faster but noisy where returns vary widely between episodes.
+    #[arg(long, value_enum, default_value_t = Selection::Evaluation)]
+    pub select: Selection,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Selection {
+    Evaluation,
+    Curve,
+}
+
+impl Selection {
+    fn name(self) -> &'static str {
+        match self {
+            Selection::Evaluation => "evaluation",
+            Selection::Curve => "curve",
+        }
+    }
+}
+
+fn curve() -> String {
+    "curve".into()
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -47,6 +71,10 @@ pub struct ZooEntry {
     pub episodes: usize,
     pub actor_sha256: String,
     pub command: String,
+    /// How the level was chosen (`offsafe zoo --select`); rows written before the option were
+    /// chosen by the training curve.
+    #[serde(default = "curve")]
+    pub selected_by: String,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -77,10 +105,18 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
     }
     candidates.retain(|c| c.1.is_finite());
     candidates.sort_by_key(|c| c.2);
-    let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
     if candidates.is_empty() {
         return Err(Error::Invalid(format!("{} holds no evaluated checkpoints", dir.display())));
     }
+    if a.select == Selection::Evaluation {
+        let bar = indicatif::ProgressBar::new(candidates.len() as u64);
+        for c in &mut candidates {
+            c.1 = evaluate(registry, &c.0, a.episodes, 0, None, 0)?.mean_return;
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+    }
+    let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
     let mut manifest: Manifest = match std::fs::read_to_string(&a.manifest) {
         Ok(t) => toml::from_str(&t).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?,
         Err(_) => Manifest::default(),
@@ -90,6 +126,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             .split_once('=')
             .and_then(|(n, f)| f.parse::<f64>().ok().map(|f| (n.trim().to_string(), f)))
             .ok_or_else(|| Error::Invalid(format!("level `{level}`: expected name=fraction, e.g. medium=0.5")))?;
+        // The checkpoint whose return is closest to the fraction of the best (by the chosen measure).
         let target = frac * best;
         let (path, _, _) =
             candidates.iter().min_by(|x, y| (x.1 - target).abs().total_cmp(&(y.1 - target).abs())).expect("non-empty");
@@ -112,6 +149,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             episodes: a.episodes,
             actor_sha256: sha,
             command: a.command.clone(),
+            selected_by: a.select.name().into(),
         };
         println!(
             "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1})",
