@@ -141,6 +141,9 @@ fn chunk_records<'a>(bytes: &'a [u8], index: &mcap::records::ChunkIndex, buf: &'
     let start = index.chunk_start_offset as usize;
     let end = start.checked_add(index.chunk_length as usize).filter(|&e| e <= bytes.len() && start + 9 <= e);
     let end = end.ok_or_else(|| corrupt("a chunk lies outside the file", "bad chunk index"))?;
+    if bytes[start] != mcap::records::op::CHUNK {
+        return Err(corrupt("the chunk index points at something else", "bad chunk index"));
+    }
     let (header, data) = match mcap::parse_record(mcap::records::op::CHUNK, &bytes[start + 9..end]) {
         Ok(mcap::records::Record::Chunk { header, data }) => (header, data),
         Ok(_) => return Err(corrupt("the chunk index points at something else", "bad chunk index")),
