@@ -235,3 +235,21 @@ fn sac_improves_on_a_tiny_task() {
         report.curve.iter().map(|r| r.eval_return).collect::<Vec<_>>()
     );
 }
+
+#[test]
+fn twin_critics_read_as_min_for_rewards_and_max_for_costs() {
+    let dev = base_device();
+    let q = QEnsemble::new(2, 3, 1, &[5], &mut rng(), &dev);
+    let (obs, act) = (vec![0.1, -0.4, 0.9, 1.0, 0.2, -0.3, -1.0, 0.5, 0.0], vec![0.3, -0.7, 0.9]);
+    let o = || tensor2(obs.clone(), 3, 3, &dev);
+    let a = || tensor2(act.clone(), 3, 1, &dev);
+    let members: Vec<Vec<f32>> = q.forward(o(), a()).into_iter().map(values).collect();
+    let (lo, hi) = (values(q.min(o(), a())), values(q.max(o(), a())));
+    for i in 0..3 {
+        assert_eq!(lo[i], members[0][i].min(members[1][i]));
+        assert_eq!(hi[i], members[0][i].max(members[1][i]));
+    }
+    assert!((0..3).any(|i| hi[i] > lo[i]), "two freshly initialised critics disagree somewhere");
+    // SAC-Lag reads its cost critics pessimistically unless told otherwise.
+    assert!(SacConfig::default().pessimistic_cost);
+}

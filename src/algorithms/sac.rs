@@ -59,6 +59,9 @@ pub struct SacConfig {
     pub lambda_init: f64,
     /// PID-Lagrangian gains (Kp, Ki, Kd); None: gradient ascent with `lambda_lr`.
     pub pid: Option<[f64; 3]>,
+    /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
+    /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
+    pub pessimistic_cost: bool,
     pub normalize_observations: bool,
 }
 
@@ -84,6 +87,7 @@ impl Default for SacConfig {
             lambda_lr: 0.01,
             lambda_init: 0.0,
             pid: None,
+            pessimistic_cost: true,
             normalize_observations: false,
         }
     }
@@ -243,7 +247,7 @@ impl Sac {
 
         // Cost critic (SAC-Lag).
         if let (Some(cc), Some(ct)) = (self.cost_critic.clone(), self.cost_target.as_ref()) {
-            let qc_next = ct.min(next, next_a);
+            let qc_next = if self.cfg.pessimistic_cost { ct.max(next, next_a) } else { ct.min(next, next_a) };
             let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
             let yc = tensor2(values(yc), n, 1, &self.device);
             let qs = cc.forward(obs.clone(), act.clone());
@@ -264,7 +268,8 @@ impl Sac {
         let q = self.critic.min(obs.clone(), a_new.clone());
         let mut loss = (logp.clone() * alpha - q).mean();
         if let (Some(cc), Some(lag)) = (&self.cost_critic, &self.lagrange) {
-            loss = loss + cc.min(obs, a_new).mean() * lag.lambda as f32;
+            let qc = if self.cfg.pessimistic_cost { cc.max(obs, a_new) } else { cc.min(obs, a_new) };
+            loss = loss + qc.mean() * lag.lambda as f32;
         }
         stats.actor_loss = values(loss.clone())[0] as f64;
         let logp_host = values(logp.detach());

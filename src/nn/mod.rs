@@ -150,6 +150,13 @@ impl QEnsemble {
         min_of(self.forward(obs, act))
     }
 
+    /// The elementwise maximum over members (a pessimistic estimate of a cost).
+    pub fn max(&self, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
+        let mut it = self.forward(obs, act).into_iter();
+        let first = it.next().expect("at least one member");
+        it.fold(first, |m, q| m.max_pair(q))
+    }
+
     /// State-value members (built with `act = 0`): one [batch, 1] tensor each.
     pub fn forward_state(&self, obs: Tensor<2>) -> Vec<Tensor<2>> {
         self.nets.iter().map(|n| n.forward(obs.clone())).collect()
