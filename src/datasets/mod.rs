@@ -216,9 +216,9 @@ pub fn to_bytes(metadata: &BTreeMap<String, String>, od: usize, ad: usize, episo
     to_bytes_with(metadata, od, ad, episodes, Some(COMPRESSION))
 }
 
-/// Chunk compression of the files `offsafe collect` writes. lz4 over zstd because a load is
-/// bound by decompression: 1 M PointGoal1 transitions load in about half zstd's time from a
-/// file about 10 % larger (`cargo bench --bench datasets` prints both).
+/// Chunk compression of the files `offsafe collect` writes. lz4 over zstd because decompression
+/// dominates a load: 1 M PointGoal1 transitions load 1.3× faster than from zstd chunks, from a
+/// file 20 % larger (126 against 105 MB; `cargo bench --bench datasets` prints all three codecs).
 pub const COMPRESSION: mcap::Compression = mcap::Compression::Lz4;
 
 /// [`to_bytes`] with another chunk compression (`None`: uncompressed chunks). Any of them reads back.
