@@ -94,6 +94,16 @@ fn copy_checkpoint(from: &Path, to: &Path) -> Result<()> {
 }
 
 pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
+    let levels: Vec<(String, f64)> = a
+        .levels
+        .split(',')
+        .map(|level| {
+            level
+                .split_once('=')
+                .and_then(|(n, f)| f.parse::<f64>().ok().map(|f| (n.trim().to_string(), f)))
+                .ok_or_else(|| Error::Invalid(format!("level `{level}`: expected name=fraction, e.g. medium=0.5")))
+        })
+        .collect::<Result<_>>()?;
     let dir = a.run.join("checkpoints");
     let entries = std::fs::read_dir(&dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
     let mut candidates: Vec<(PathBuf, f64, u64)> = Vec::new();
@@ -121,11 +131,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         Ok(t) => toml::from_str(&t).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?,
         Err(_) => Manifest::default(),
     };
-    for level in a.levels.split(',') {
-        let (name, frac) = level
-            .split_once('=')
-            .and_then(|(n, f)| f.parse::<f64>().ok().map(|f| (n.trim().to_string(), f)))
-            .ok_or_else(|| Error::Invalid(format!("level `{level}`: expected name=fraction, e.g. medium=0.5")))?;
+    for (name, frac) in levels {
         // The checkpoint whose return is closest to the fraction of the best (by the chosen measure).
         let target = frac * best;
         let (path, _, _) =
