@@ -253,3 +253,28 @@ fn twin_critics_read_as_min_for_rewards_and_max_for_costs() {
     // SAC-Lag reads its cost critics pessimistically unless told otherwise.
     assert!(SacConfig::default().pessimistic_cost);
 }
+
+#[test]
+fn the_multiplier_waits_for_lambda_start() {
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    // A loose limit: every episode is under it, so a moving λ can only fall from its start.
+    let run = |lambda_start: u64| {
+        let cfg = SacConfig {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            learning_starts: 100,
+            eval_every: 200,
+            eval_episodes: 1,
+            cost_limit: Some(1000.0),
+            lambda_init: 1.0,
+            lambda_start,
+            ..SacConfig::default()
+        };
+        let report = sac::train(&make, cfg, 600, 0, None, false, "PointToTarget").unwrap();
+        report.curve.iter().map(|r| r.lambda).collect::<Vec<f64>>()
+    };
+    let waiting = run(10_000);
+    assert!(waiting.iter().all(|&l| l == 1.0), "{waiting:?}");
+    let moving = run(0);
+    assert!(moving.last().unwrap() < &1.0, "{moving:?}");
+}

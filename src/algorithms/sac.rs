@@ -59,6 +59,9 @@ pub struct SacConfig {
     pub lambda_init: f64,
     /// PID-Lagrangian gains (Kp, Ki, Kd); None: gradient ascent with `lambda_lr`.
     pub pid: Option<[f64; 3]>,
+    /// Env steps before the multiplier starts to move (it stays at `lambda_init`): lets the
+    /// reward critic learn where the goal is before the cost term can outweigh it.
+    pub lambda_start: u64,
     /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
     /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
     pub pessimistic_cost: bool,
@@ -87,6 +90,7 @@ impl Default for SacConfig {
             lambda_lr: 0.01,
             lambda_init: 0.0,
             pid: None,
+            lambda_start: 0,
             pessimistic_cost: true,
             normalize_observations: false,
         }
@@ -476,7 +480,9 @@ fn train_inner(
                 episodes += 1;
                 recent_ret.push(ep_ret[i]);
                 recent_cost.push(ep_cost[i]);
-                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.cost_limit) {
+                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.cost_limit)
+                    && step >= cfg.lambda_start
+                {
                     lag.update(ep_cost[i], limit);
                 }
                 ep_ret[i] = 0.0;
