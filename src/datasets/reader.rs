@@ -153,35 +153,27 @@ fn chunk_records<'a>(bytes: &'a [u8], index: &mcap::records::ChunkIndex, buf: &'
         std::borrow::Cow::Borrowed(d) => d,
         std::borrow::Cow::Owned(_) => return Err(corrupt("cannot read a chunk", "not borrowed from the file")),
     };
-    match header.compression.as_str() {
-        "" => Ok(data),
-        "zstd" => {
-            let size = header.uncompressed_size as usize;
-            buf.clear();
-            buf.try_reserve(size).map_err(|e| corrupt("a chunk claims an impossible size", e))?;
-            let mut zstd = zstd::bulk::Decompressor::new().map_err(|e| corrupt("cannot start zstd", e))?;
-            let n = zstd.decompress_to_buffer(data, buf).map_err(|e| corrupt("cannot decompress a chunk", e))?;
-            if n != size {
-                return Err(corrupt("a chunk decompresses to the wrong size", format!("{n} bytes, not {size}")));
-            }
-            Ok(buf.as_slice())
-        }
-        "lz4" => {
-            use std::io::Read;
-            let size = header.uncompressed_size as usize;
-            buf.clear();
-            buf.try_reserve(size).map_err(|e| corrupt("a chunk claims an impossible size", e))?;
-            let mut lz4 = lz4::Decoder::new(data).map_err(|e| corrupt("cannot start lz4", e))?;
-            let n = lz4.read_to_end(buf).map_err(|e| corrupt("cannot decompress a chunk", e))?;
-            if n != size {
-                return Err(corrupt("a chunk decompresses to the wrong size", format!("{n} bytes, not {size}")));
-            }
-            Ok(buf.as_slice())
-        }
-        other => Err(Error::Dataset(format!(
-            "a chunk is compressed with `{other}`; offsafe reads lz4, zstd or uncompressed chunks"
-        ))),
+    let codec = header.compression.as_str();
+    if codec.is_empty() {
+        return Ok(data);
     }
+    let size = header.uncompressed_size as usize;
+    buf.clear();
+    buf.try_reserve(size).map_err(|e| corrupt("a chunk claims an impossible size", e))?;
+    let decompressed = match codec {
+        "zstd" => zstd::bulk::Decompressor::new().and_then(|mut z| z.decompress_to_buffer(data, buf)),
+        "lz4" => lz4::Decoder::new(data).and_then(|mut d| std::io::Read::read_to_end(&mut d, buf)),
+        other => {
+            return Err(Error::Dataset(format!(
+                "a chunk is compressed with `{other}`; offsafe reads lz4, zstd or uncompressed chunks"
+            )));
+        }
+    };
+    let n = decompressed.map_err(|e| corrupt("cannot decompress a chunk", e))?;
+    if n != size {
+        return Err(corrupt("a chunk decompresses to the wrong size", format!("{n} bytes, not {size}")));
+    }
+    Ok(buf.as_slice())
 }
 
 /// The episode messages of one chunk, decoded in place.
