@@ -128,6 +128,11 @@ impl Lagrange {
     }
 }
 
+/// The twin cost critics read as one estimate: the larger (pessimistic) or the smaller.
+fn cost_estimate(critics: &QEnsemble, pessimistic: bool, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
+    if pessimistic { critics.max(obs, act) } else { critics.min(obs, act) }
+}
+
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct UpdateStats {
     pub critic_loss: f64,
@@ -251,7 +256,7 @@ impl Sac {
 
         // Cost critic (SAC-Lag).
         if let (Some(cc), Some(ct)) = (self.cost_critic.clone(), self.cost_target.as_ref()) {
-            let qc_next = if self.cfg.pessimistic_cost { ct.max(next, next_a) } else { ct.min(next, next_a) };
+            let qc_next = cost_estimate(ct, self.cfg.pessimistic_cost, next, next_a);
             let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
             let yc = tensor2(values(yc), n, 1, &self.device);
             let qs = cc.forward(obs.clone(), act.clone());
@@ -272,8 +277,7 @@ impl Sac {
         let q = self.critic.min(obs.clone(), a_new.clone());
         let mut loss = (logp.clone() * alpha - q).mean();
         if let (Some(cc), Some(lag)) = (&self.cost_critic, &self.lagrange) {
-            let qc = if self.cfg.pessimistic_cost { cc.max(obs, a_new) } else { cc.min(obs, a_new) };
-            loss = loss + qc.mean() * lag.lambda as f32;
+            loss = loss + cost_estimate(cc, self.cfg.pessimistic_cost, obs, a_new).mean() * lag.lambda as f32;
         }
         stats.actor_loss = values(loss.clone())[0] as f64;
         let logp_host = values(logp.detach());
