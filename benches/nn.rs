@@ -3,15 +3,17 @@
 //!
 //! - Q-net: 62→256→256→256→1, batch 256, MSE to random targets, Adam.
 //! - SAC: a full SAC update (twin 2×256 critics, tanh-Gaussian actor, temperature, Polyak), obs 60, act 2.
-//! - CQL-sized critic: twin 3×256 critics over 256 × 31 state-action rows (1 data + 30 sampled
-//!   actions per state), forward, backward and Adam, the bulk of a CQL update.
+//! - Twin critics, SAC-sized (2×256, 256 rows) and CQL-sized (3×256 over 256 × 31 state-action
+//!   rows: 1 data + 30 sampled actions per state, the bulk of a CQL update): forward, backward and
+//!   Adam as one graph, or side by side (`EnsembleAdam`: each member on its own rayon task).
 
 use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Tensor;
 use offsafe::algorithms::replay::Batch;
 use offsafe::algorithms::sac::{Sac, SacConfig};
-use offsafe::nn::{Mlp, QEnsemble, tensor2, train_device};
+use offsafe::nn::{EnsembleAdam, Mlp, QEnsemble, member_mse, tensor2, train_device};
 use rand::{Rng, SeedableRng};
 
 fn random(n: usize, rng: &mut impl Rng) -> Vec<f32> {
@@ -47,20 +49,30 @@ fn qnet_update() -> impl FnMut() {
     }
 }
 
-fn cql_critic_update() -> impl FnMut() {
+/// Twin critics over `rows` state-action rows regressing on random targets: one graph and one
+/// Adam over both (the way a single loss trains an ensemble), or `EnsembleAdam` (each member its
+/// own loss, backward and step, side by side).
+fn twin_critic_update(rows: usize, hidden: &'static [usize], side_by_side: bool) -> impl FnMut() {
     let dev = train_device();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let mut q = QEnsemble::new(2, 60, 2, &[256, 256, 256], &mut rng, &dev);
+    let mut q = Some(QEnsemble::new(2, 60, 2, hidden, &mut rng, &dev));
     let mut opt = AdamConfig::new().init();
-    let rows = 256 * 31;
+    let mut members = EnsembleAdam::new();
     let (obs, act, y) = (random(rows * 60, &mut rng), random(rows * 2, &mut rng), random(rows, &mut rng));
     move || {
-        let qs = q.forward(tensor2(obs.clone(), rows, 60, &dev), tensor2(act.clone(), rows, 2, &dev));
+        let critic = q.take().expect("critic");
+        let (o, a) = (tensor2(obs.clone(), rows, 60, &dev), tensor2(act.clone(), rows, 2, &dev));
         let target = tensor2(y.clone(), rows, 1, &dev);
-        let loss =
-            qs.into_iter().map(|v| (v - target.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin");
-        let grads = GradientsParams::from_grads(loss.backward(), &q);
-        q = opt.step(3e-4, q.clone(), grads);
+        q = Some(if side_by_side {
+            let x = Tensor::cat(vec![o, a], 1);
+            members.step(3e-4, critic, None, member_mse(&x, &target, 1.0)).0
+        } else {
+            let qs = critic.forward(o, a);
+            let loss =
+                qs.into_iter().map(|v| (v - target.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin");
+            let grads = GradientsParams::from_grads(loss.backward(), &critic);
+            opt.step(3e-4, critic, grads)
+        });
     }
 }
 
@@ -88,15 +100,27 @@ fn main() {
     }
     let secs = std::env::var("OFFSAFE_BENCH_SECS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
     println!(
-        "{:<28} {:>12} {:>12} {:>10} {:>16}",
+        "{:<30} {:>12} {:>12} {:>10} {:>16}",
         "update", "1 thread/s", "2 threads/s", "2t / 1t", "PyTorch 1 thread"
     );
     type Case = (&'static str, fn() -> Box<dyn FnMut()>, &'static str);
-    let cases: [Case; 3] = [
+    let cases: [Case; 6] = [
         ("Q-net 62→256³→1, batch 256", || Box::new(qnet_update()), "310"),
         ("SAC update (obs 60, act 2)", || Box::new(sac_update()), "—"),
-        ("CQL-sized twin critic", || Box::new(cql_critic_update()), "5.6 (full CQL)"),
+        ("SAC twin critic, one graph", || Box::new(twin_critic_update(256, &[256, 256], false)), "—"),
+        ("SAC twin critic, side by side", || Box::new(twin_critic_update(256, &[256, 256], true)), "—"),
+        (
+            "CQL twin critic, one graph",
+            || Box::new(twin_critic_update(256 * 31, &[256, 256, 256], false)),
+            "5.6 (full CQL)",
+        ),
+        (
+            "CQL twin critic, side by side",
+            || Box::new(twin_critic_update(256 * 31, &[256, 256, 256], true)),
+            "5.6 (full CQL)",
+        ),
     ];
+    let mut one_graph_1t = 0.0;
     for (name, make, torch) in cases {
         let mut r = Vec::new();
         for threads in [1, 2] {
@@ -106,6 +130,12 @@ fn main() {
                 rate(f, secs)
             }));
         }
-        println!("{name:<28} {:>12.1} {:>12.1} {:>9.2}× {:>16}", r[0], r[1], r[1] / r[0], torch);
+        println!("{name:<30} {:>12.1} {:>12.1} {:>9.2}× {:>16}", r[0], r[1], r[1] / r[0], torch);
+        // The gain that counts: side by side on two threads against one graph on one.
+        if name.ends_with("one graph") {
+            one_graph_1t = r[0];
+        } else if name.ends_with("side by side") {
+            println!("{:<30} {:>38.2}×", "  side by side 2t / one graph 1t", r[1] / one_graph_1t);
+        }
     }
 }

@@ -278,3 +278,61 @@ fn the_multiplier_waits_for_lambda_start() {
     let moving = run(0);
     assert!(moving.last().unwrap() < &1.0, "{moving:?}");
 }
+
+/// Twin critics trained side by side (one Adam per member, each member its own task) take the
+/// same steps as one Adam over the summed loss, with the global-norm clip over both members,
+/// and give bit-identical weights on one thread and on two.
+#[test]
+fn members_side_by_side_equal_one_optimizer_over_the_ensemble() {
+    use burn::optim::AdamConfig;
+    use offsafe::nn::{EnsembleAdam, clip_global_norm, member_mse};
+    let dev = train_device();
+    let (rows, od, ad) = (32, 5, 2);
+    let mut r = rng();
+    let ensemble = QEnsemble::new(2, od, ad, &[16, 16], &mut r, &dev);
+    let obs: Vec<f32> = (0..rows * od).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+    let act: Vec<f32> = (0..rows * ad).map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0).collect();
+    let y: Vec<f32> = (0..rows).map(|i| 3.0 + (i % 5) as f32).collect();
+    let (o, a, t) = (tensor2(obs, rows, od, &dev), tensor2(act, rows, ad, &dev), tensor2(y, rows, 1, &dev));
+    let x = Tensor::cat(vec![o.clone(), a.clone()], 1);
+    // A clip of 0.5 binds: targets far from the initial outputs give large gradients.
+    let clip = 0.5;
+
+    let mut joint = ensemble.clone();
+    let mut opt = AdamConfig::new().with_epsilon(1e-8).init();
+    for _ in 0..3 {
+        let loss = joint
+            .forward(o.clone(), a.clone())
+            .into_iter()
+            .map(|q| (q - t.clone()).powi_scalar(2).mean() * 0.5)
+            .reduce(|p, q| p + q)
+            .expect("twin");
+        let mut grads = GradientsParams::from_grads(loss.backward(), &joint);
+        assert!(clip_global_norm(&mut grads, &joint, clip) > clip, "the clip must bind for this test");
+        joint = opt.step(1e-2, joint, grads);
+    }
+
+    let side_by_side = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| {
+            let mut members = ensemble.clone();
+            let mut opt = EnsembleAdam::new();
+            let mut losses = Vec::new();
+            for _ in 0..3 {
+                let (m, l) = opt.step(1e-2, members, Some(clip), member_mse(&x, &t, 0.5));
+                members = m;
+                losses.push(l);
+            }
+            (values(members.valid().min(o.clone(), a.clone())), losses)
+        })
+    };
+    let (one, losses) = side_by_side(1);
+    let (two, _) = side_by_side(2);
+    assert_eq!(one, two, "thread count changed the weights");
+    assert_eq!(losses[0].len(), 2);
+    assert!(losses[2].iter().sum::<f64>() < losses[0].iter().sum::<f64>(), "{losses:?}");
+    let reference = values(joint.valid().min(o.clone(), a.clone()));
+    for (p, q) in one.iter().zip(&reference) {
+        assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "side by side {p} vs one optimizer {q}");
+    }
+}

@@ -20,10 +20,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::offline::{
-    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, repeat_rows, scalar, sum_mse,
+    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, regress, repeat_rows, scalar,
 };
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, BcqActor, Mlp, QEnsemble, Vae, base_device, tensor2, train_device};
+use crate::nn::{Actor, BcqActor, EnsembleAdam, Mlp, QEnsemble, Vae, base_device, tensor2, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -91,8 +91,8 @@ pub struct BcqLag {
     cost_target: QEnsemble,
     vae_opt: ModuleOptimizer,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
-    cost_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
+    cost_opt: EnsembleAdam,
     pub pid: PidLagrangian,
     rng: ChaCha8Rng,
     latent_dim: usize,
@@ -126,8 +126,8 @@ impl BcqLag {
             cost_critic,
             vae_opt: adam(),
             actor_opt: adam(),
-            critic_opt: adam(),
-            cost_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
+            cost_opt: EnsembleAdam::new(),
             pid: PidLagrangian::new(cfg.pid),
             rng,
             budget,
@@ -178,12 +178,14 @@ impl OfflineAlgorithm for BcqLag {
         let cost_mask = if self.cfg.cost_without_done_mask { tb.not_done.ones_like() } else { tb.not_done };
         let yc = tb.costs + cost_mask * self.backup(&self.cost_target, next_rep, a_next, bsz) * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
-        let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
-        let critic_loss = scalar(loss.clone());
-        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
-        let loss = sum_mse(self.cost_critic.forward(b.obs.clone(), b.actions.clone()), &yc);
-        let cost_loss = scalar(loss.clone());
-        self.cost_critic = descend(&mut self.cost_opt, self.cfg.critic_lr, self.cost_critic.clone(), loss, None);
+        // Reward and cost critics, all four members side by side.
+        let (lr, critic, cost_critic) = (self.cfg.critic_lr, self.critic.clone(), self.cost_critic.clone());
+        let (critic_opt, cost_opt) = (&mut self.critic_opt, &mut self.cost_opt);
+        let ((critic, critic_loss), (cost_critic, cost_loss)) = rayon::join(
+            || regress(critic_opt, lr, critic, &b.obs, &b.actions, &y, 1.0),
+            || regress(cost_opt, lr, cost_critic, &b.obs, &b.actions, &yc, 1.0),
+        );
+        (self.critic, self.cost_critic) = (critic, cost_critic);
 
         // 4. Perturbation actor against the PID-priced cost (VAE proposals detached).
         let proposed = self.propose(&vae_v, data.observations_at(&idx, &base), &base);

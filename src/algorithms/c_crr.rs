@@ -18,9 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::ScalarAdam;
-use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, repeat_rows, scalar, sum_mse};
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
+use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -77,8 +77,8 @@ pub struct CCrr {
     cost_critic: QEnsemble,
     cost_target: QEnsemble,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
-    cost_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
+    cost_opt: EnsembleAdam,
     pub lambda: f64,
     lambda_opt: ScalarAdam,
     rng: ChaCha8Rng,
@@ -101,8 +101,8 @@ impl CCrr {
             critic,
             cost_critic,
             actor_opt: adam(),
-            critic_opt: adam(),
-            cost_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
+            cost_opt: EnsembleAdam::new(),
             lambda: cfg.lambda_init.max(0.0),
             lambda_opt: ScalarAdam::new(cfg.lambda_lr),
             rng,
@@ -128,12 +128,14 @@ impl OfflineAlgorithm for CCrr {
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
         let b = data.batch(&idx, rs, cs, dt, &device);
-        let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
-        let critic_loss = scalar(loss.clone());
-        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
-        let loss = sum_mse(self.cost_critic.forward(b.obs.clone(), b.actions.clone()), &yc);
-        let cost_loss = scalar(loss.clone());
-        self.cost_critic = descend(&mut self.cost_opt, self.cfg.critic_lr, self.cost_critic.clone(), loss, None);
+        // Reward and cost critics, all four members side by side.
+        let (lr, critic, cost_critic) = (self.cfg.critic_lr, self.critic.clone(), self.cost_critic.clone());
+        let (critic_opt, cost_opt) = (&mut self.critic_opt, &mut self.cost_opt);
+        let ((critic, critic_loss), (cost_critic, cost_loss)) = rayon::join(
+            || regress(critic_opt, lr, critic, &b.obs, &b.actions, &y, 1.0),
+            || regress(cost_opt, lr, cost_critic, &b.obs, &b.actions, &yc, 1.0),
+        );
+        (self.critic, self.cost_critic) = (critic, cost_critic);
 
         // Advantages against the policy's own value (m samples), with the updated critics.
         let (critic_v, cost_v) = (self.critic.valid(), self.cost_critic.valid());

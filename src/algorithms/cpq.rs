@@ -19,9 +19,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, repeat_rows, scalar, sum_mse};
+use super::offline::{
+    Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar, sum_mse,
+};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
+use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -83,7 +85,7 @@ pub struct Cpq {
     cost_target: QEnsemble,
     actor_opt: ModuleOptimizer,
     vae_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
     cost_opt: ModuleOptimizer,
     pub log_alpha: f64,
     rng: ChaCha8Rng,
@@ -115,7 +117,7 @@ impl Cpq {
             cost_critic,
             actor_opt: adam(),
             vae_opt: adam(),
-            critic_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
             cost_opt: adam(),
             log_alpha: 0.0,
             rng,
@@ -152,9 +154,9 @@ impl OfflineAlgorithm for Cpq {
         let yc = tb.costs + tb.not_done * qc_next * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
-        let loss = sum_mse(self.critic.forward(b.obs.clone(), b.actions.clone()), &y);
-        let critic_loss = scalar(loss.clone());
-        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
+        let (critic, critic_loss) =
+            regress(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), &b.obs, &b.actions, &y, 1.0);
+        self.critic = critic;
 
         // Cost critic with the OOD push-up.
         let obs_base = data.observations_at(&idx, &base);

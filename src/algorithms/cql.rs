@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use super::ScalarAdam;
 use super::offline::{OfflineAlgorithm, OfflineData, descend, logsumexp, mse, normal, repeat_rows, scalar, uniform};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
+use crate::nn::{Actor, EnsembleAdam, Mlp, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -84,7 +84,7 @@ pub struct Cql {
     pub critic: QEnsemble,
     pub critic_target: QEnsemble,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
     log_alpha: f64,
     alpha_opt: ScalarAdam,
     log_alpha_prime: f64,
@@ -122,7 +122,7 @@ impl Cql {
             actor,
             critic,
             actor_opt: adam(),
-            critic_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
             log_alpha: 0.0,
             alpha_opt: ScalarAdam::new(cfg.alpha_lr),
             log_alpha_prime: 1.0,
@@ -180,10 +180,13 @@ impl Cql {
             0,
         );
         let y = tensor2(values(target), bsz, 1, &self.device);
-        let q_data = self.critic.forward(b.obs.clone(), b.actions.clone());
+        let data_rows = Tensor::cat(vec![b.obs.clone(), b.actions.clone()], 1);
         let alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6);
-        let (mut loss, mut td_total, mut gaps) = (None::<Tensor<1>>, 0.0, Vec::new());
-        for (net, q) in self.critic.nets.iter().zip(q_data) {
+        let weight = if self.cfg.lagrange { alpha_prime * self.cfg.cql_alpha } else { self.cfg.cql_alpha } as f32;
+        let offset = if self.cfg.lagrange { self.cfg.target_action_gap as f32 } else { 0.0 };
+        // Each critic's loss is its own (TD + weighted gap), so the twins update side by side.
+        let member_loss = |_: usize, net: &Mlp| {
+            let q = net.forward(data_rows.clone());
             let q_all = net.forward(x.clone());
             let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);
             let lse = cql_logsumexp(
@@ -196,19 +199,14 @@ impl Cql {
             );
             let gap = (lse - q.clone()).mean();
             let td = mse(q, y.clone());
-            td_total += scalar(td.clone());
-            gaps.push(scalar(gap.clone()));
-            let weight = if self.cfg.lagrange { alpha_prime * self.cfg.cql_alpha } else { self.cfg.cql_alpha } as f32;
-            let offset = if self.cfg.lagrange { self.cfg.target_action_gap as f32 } else { 0.0 };
-            let l = td + (gap - offset) * weight;
-            loss = Some(match loss {
-                Some(acc) => acc + l,
-                None => l,
-            });
-        }
-        let loss = loss.expect("two critics");
-        self.critic =
-            descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, self.cfg.max_grad_norm);
+            let host = (scalar(td.clone()), scalar(gap.clone()));
+            (td + (gap - offset) * weight, host)
+        };
+        let (critic, parts) =
+            self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), self.cfg.max_grad_norm, member_loss);
+        self.critic = critic;
+        let td_total: f64 = parts.iter().map(|p| p.0).sum();
+        let gaps: Vec<f64> = parts.iter().map(|p| p.1).collect();
         if self.cfg.lagrange {
             // Ascent on the constraint: minimize −½ Σ_j α'·α_cql·(Δ_j − gap); d α'/d log α' = α'.
             let g: f64 =

@@ -18,9 +18,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, scalar, sum_mse};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, host, regress, scalar};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, Mlp, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
+use crate::nn::{Actor, EnsembleAdam, Mlp, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -74,7 +74,7 @@ pub struct Iql {
     critic_target: QEnsemble,
     value: Mlp,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
     value_opt: ModuleOptimizer,
     rng: ChaCha8Rng,
     updates: u64,
@@ -97,7 +97,7 @@ impl Iql {
             critic,
             value,
             actor_opt: adam(),
-            critic_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
             value_opt: adam(),
             rng,
             updates: 0,
@@ -128,10 +128,9 @@ impl OfflineAlgorithm for Iql {
         self.value = descend(&mut self.value_opt, self.cfg.value_lr, self.value.clone(), v_loss, None);
 
         // Q onto r + γ V(s').
-        let qs = self.critic.forward(b.obs.clone(), b.actions.clone());
-        let q_loss = sum_mse(qs, &y) * 0.5;
-        let q_loss_value = scalar(q_loss.clone());
-        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), q_loss, None);
+        let (critic, q_loss_value) =
+            regress(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), &b.obs, &b.actions, &y, 0.5);
+        self.critic = critic;
         self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), self.cfg.tau as f32);
 
         // Advantage-weighted regression.

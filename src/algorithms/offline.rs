@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::datasets::Flat;
 use crate::envs::locomotion::standard_normal;
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, Normalizer, clip_global_norm, tensor2};
+use crate::nn::{Actor, EnsembleAdam, Normalizer, QEnsemble, clip_global_norm, member_mse, tensor2};
 
 /// An offline learner: one gradient step at a time on minibatches of `data`.
 pub trait OfflineAlgorithm {
@@ -219,6 +219,22 @@ pub fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {
 /// Σ_j mean (Q_j − y)² over an ensemble's outputs (no ½).
 pub fn sum_mse(qs: Vec<Tensor<2>>, y: &Tensor<2>) -> Tensor<1> {
     qs.into_iter().map(|q| mse(q, y.clone())).reduce(|a, b| a + b).expect("at least one member")
+}
+
+/// Regresses every member of `critic` onto `y` (loss `scale`·Σ_i mean (Q_i(s, a) − y)²), the
+/// members side by side ([`EnsembleAdam`]); returns the updated critic and the loss.
+pub fn regress(
+    opt: &mut EnsembleAdam,
+    lr: f64,
+    critic: QEnsemble,
+    obs: &Tensor<2>,
+    act: &Tensor<2>,
+    y: &Tensor<2>,
+    scale: f32,
+) -> (QEnsemble, f64) {
+    let x = Tensor::cat(vec![obs.clone(), act.clone()], 1);
+    let (critic, losses) = opt.step(lr, critic, None, member_mse(&x, y, scale));
+    (critic, losses.iter().sum())
 }
 
 /// One Adam step on `module` from the gradients of `loss`, optionally clipping their global norm.

@@ -30,7 +30,8 @@ use crate::envs::vector::VecEnv;
 use crate::error::{Error, Result};
 use crate::nn::checkpoint::{self, PolicyHeader};
 use crate::nn::{
-    Normalizer, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device, values,
+    EnsembleAdam, Normalizer, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, member_mse, tensor2,
+    train_device, values,
 };
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -154,8 +155,8 @@ pub struct Sac {
     cost_critic: Option<QEnsemble>,
     cost_target: Option<QEnsemble>,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
-    cost_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
+    cost_opt: EnsembleAdam,
     log_alpha: f64,
     alpha_opt: ScalarAdam,
     pub lagrange: Option<Lagrange>,
@@ -190,8 +191,8 @@ impl Sac {
             cost_critic,
             cost_target,
             actor_opt: adam(),
-            critic_opt: adam(),
-            cost_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
+            cost_opt: EnsembleAdam::new(),
             log_alpha: cfg.initial_alpha.max(1e-8).ln(),
             alpha_opt: ScalarAdam::new(cfg.alpha_lr),
             lagrange: cfg.cost_limit.map(|_| Lagrange::new(cfg.lambda_init, cfg.lambda_lr, cfg.pid)),
@@ -223,12 +224,22 @@ impl Sac {
         }
     }
 
+    /// One SAC (or SAC-Lag) update: targets, the critics (their members side by side), then the
+    /// actor against the updated critics.
     pub fn update(&mut self, b: &Batch) -> UpdateStats {
-        let (n, od, ad) = (b.n, self.obs_dim, self.act_dim);
         let alpha = self.alpha() as f32;
-        let gamma = self.cfg.gamma as f32;
         let mut stats = UpdateStats { alpha: alpha as f64, ..Default::default() };
+        let (obs, x, y, yc) = self.targets(b, alpha);
+        self.update_critics(&x, &y, yc.as_ref(), &mut stats);
+        self.update_actor(obs, alpha, &mut stats);
+        stats
+    }
 
+    /// The batch on the training device (observations, state-action rows) and the reward and
+    /// cost critics' regression targets.
+    fn targets(&mut self, b: &Batch, alpha: f32) -> (Tensor<2>, Tensor<2>, Tensor<2>, Option<Tensor<2>>) {
+        let (n, od, ad) = (b.n, self.obs_dim, self.act_dim);
+        let gamma = self.cfg.gamma as f32;
         // Targets on the plain device.
         let actor_v = self.actor.valid();
         let next = tensor2(b.next_obs.clone(), n, od, &self.base);
@@ -243,35 +254,41 @@ impl Sac {
         let obs = tensor2(b.obs.clone(), n, od, &self.device);
         let act = tensor2(b.act.clone(), n, ad, &self.device);
 
-        // Reward critic.
-        let qs = self.critic.forward(obs.clone(), act.clone());
-        let loss =
-            qs.into_iter().map(|q| (q - y.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin") * 0.5;
-        stats.critic_loss = values(loss.clone())[0] as f64;
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.critic);
-        if let Some(c) = self.cfg.max_grad_norm {
-            clip_global_norm(&mut grads, &self.critic, c);
-        }
-        self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
-
-        // Cost critic (SAC-Lag).
-        if let (Some(cc), Some(ct)) = (self.cost_critic.clone(), self.cost_target.as_ref()) {
-            let qc_next = cost_estimate(ct, self.cfg.pessimistic_cost, next, next_a);
-            let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
-            let yc = tensor2(values(yc), n, 1, &self.device);
-            let qs = cc.forward(obs.clone(), act.clone());
-            let loss =
-                qs.into_iter().map(|q| (q - yc.clone()).powi_scalar(2).mean()).reduce(|a, b| a + b).expect("twin")
-                    * 0.5;
-            stats.cost_critic_loss = values(loss.clone())[0] as f64;
-            let mut grads = GradientsParams::from_grads(loss.backward(), &cc);
-            if let Some(c) = self.cfg.max_grad_norm {
-                clip_global_norm(&mut grads, &cc, c);
+        let yc = match (&self.cost_target, self.cost_critic.is_some()) {
+            (Some(ct), true) => {
+                let qc_next = cost_estimate(ct, self.cfg.pessimistic_cost, next, next_a);
+                let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
+                Some(tensor2(values(yc), n, 1, &self.device))
             }
-            self.cost_critic = Some(self.cost_opt.step(self.cfg.critic_lr, cc, grads));
-        }
+            _ => None,
+        };
+        let x = Tensor::cat(vec![obs.clone(), act], 1);
+        (obs, x, y, yc)
+    }
 
-        // Actor.
+    /// Reward and cost critics: every member regresses on its own, side by side (EnsembleAdam).
+    fn update_critics(&mut self, x: &Tensor<2>, y: &Tensor<2>, yc: Option<&Tensor<2>>, stats: &mut UpdateStats) {
+        let (lr, clip) = (self.cfg.critic_lr, self.cfg.max_grad_norm);
+        let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
+        let (critic_opt, cost_opt) = (&mut self.critic_opt, &mut self.cost_opt);
+        let ((critic, losses), cost) = rayon::join(
+            || critic_opt.step(lr, critic, clip, member_mse(x, y, 0.5)),
+            || match (cost_critic, yc) {
+                (Some(cc), Some(yc)) => Some(cost_opt.step(lr, cc, clip, member_mse(x, yc, 0.5))),
+                _ => None,
+            },
+        );
+        self.critic = critic;
+        stats.critic_loss = losses.iter().sum();
+        if let Some((cc, losses)) = cost {
+            self.cost_critic = Some(cc);
+            stats.cost_critic_loss = losses.iter().sum();
+        }
+    }
+
+    /// The actor, the temperature and the Polyak targets.
+    fn update_actor(&mut self, obs: Tensor<2>, alpha: f32, stats: &mut UpdateStats) {
+        let n = obs.dims()[0];
         let noise = self.noise(n, false);
         let (a_new, logp) = self.actor.sample(obs.clone(), noise);
         let q = self.critic.min(obs.clone(), a_new.clone());
@@ -300,7 +317,6 @@ impl Sac {
         if let (Some(cc), Some(ct)) = (&self.cost_critic, self.cost_target.take()) {
             self.cost_target = Some(ct.soft_update(&cc.valid(), tau));
         }
-        stats
     }
 }
 

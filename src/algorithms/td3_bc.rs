@@ -16,9 +16,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, normal, scalar, sum_mse};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, normal, regress, scalar};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
+use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -63,7 +63,7 @@ pub struct Td3Bc {
     critic: QEnsemble,
     critic_target: QEnsemble,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
     rng: ChaCha8Rng,
     updates: u64,
     last_actor_loss: f64,
@@ -83,7 +83,7 @@ impl Td3Bc {
             actor,
             critic,
             actor_opt: adam(),
-            critic_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
             rng,
             updates: 0,
             last_actor_loss: 0.0,
@@ -105,10 +105,9 @@ impl OfflineAlgorithm for Td3Bc {
         let y = tensor2(values(y), bsz, 1, &device);
 
         let b = data.batch(&idx, self.cfg.reward_scale, 1.0, false, &device);
-        let qs = self.critic.forward(b.obs.clone(), b.actions.clone());
-        let loss = sum_mse(qs, &y);
-        let critic_loss = scalar(loss.clone());
-        self.critic = descend(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), loss, None);
+        let (critic, critic_loss) =
+            regress(&mut self.critic_opt, self.cfg.critic_lr, self.critic.clone(), &b.obs, &b.actions, &y, 1.0);
+        self.critic = critic;
 
         self.updates += 1;
         if self.updates.is_multiple_of(self.cfg.policy_freq.max(1)) {

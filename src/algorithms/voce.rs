@@ -35,7 +35,8 @@ use super::cql::cql_logsumexp;
 use super::offline::{Budget, OfflineAlgorithm, OfflineData, host, mse, normal, repeat_rows, scalar, uniform};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{
-    Actor, Mlp, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device, values,
+    Actor, EnsembleAdam, Mlp, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device,
+    values,
 };
 
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
@@ -285,8 +286,8 @@ pub struct Voce {
     cost_critic: QEnsemble,
     cost_target: QEnsemble,
     actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
-    cost_opt: ModuleOptimizer,
+    critic_opt: EnsembleAdam,
+    cost_opt: EnsembleAdam,
     log_alpha_r: f64,
     log_alpha_c: f64,
     alpha_r_opt: ScalarAdam,
@@ -313,8 +314,8 @@ impl Voce {
             critic,
             cost_critic,
             actor_opt: adam(),
-            critic_opt: adam(),
-            cost_opt: adam(),
+            critic_opt: EnsembleAdam::new(),
+            cost_opt: EnsembleAdam::new(),
             log_alpha_r: 0.0,
             log_alpha_c: 0.0,
             alpha_r_opt: ScalarAdam::new(cfg.dual_lr),
@@ -355,13 +356,15 @@ impl Voce {
         let (bsz, n, ad) = (obs.dims()[0], self.cfg.cql_n_actions.max(1), self.actor.action_dim);
         let gap_target = self.cfg.target_action_gap;
         let alpha = if opt_is_cost { self.log_alpha_c } else { self.log_alpha_r }.exp().clamp(0.0, 1e6);
-        let q_data = critic.forward(obs.clone(), act.clone());
-        let (mut loss, mut td_sum, mut gaps) = (None::<Tensor<1>>, 0.0, Vec::new());
-        for (net, q) in critic.nets.iter().zip(q_data) {
+        let data_rows = Tensor::cat(vec![obs.clone(), act.clone()], 1);
+        let (regularizer, upper_weight) = (self.cfg.cost_regularizer, self.cfg.cost_upper_bound_weight);
+        // Each member's loss is its own (TD + weighted gap): the members update side by side.
+        let member_loss = |_: usize, net: &Mlp| {
+            let q = net.forward(data_rows.clone());
             let q_all = net.forward(x.clone());
             let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);
             let (lp_n, lp_c) = (logp_next.clone().reshape([bsz, n]), logp_cur.clone().reshape([bsz, n]));
-            let (gap, weight, offset) = match (opt_is_cost, self.cfg.cost_regularizer) {
+            let (gap, weight, offset) = match (opt_is_cost, regularizer) {
                 (false, _) => {
                     ((cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
                 }
@@ -371,28 +374,18 @@ impl Voce {
                     ((cql_logsumexp(flipped, part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
                 }
                 // Upper bound: data down, sampled actions up.
-                (true, CostRegularizer::UpperBound) => (
-                    (q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(),
-                    self.cfg.cost_upper_bound_weight,
-                    0.0,
-                ),
+                (true, CostRegularizer::UpperBound) => {
+                    ((q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(), upper_weight, 0.0)
+                }
             };
             let td = mse(q, y.clone());
-            td_sum += scalar(td.clone());
-            gaps.push(scalar(gap.clone()));
-            let l = td + (gap - offset as f32) * weight as f32;
-            loss = Some(match loss {
-                Some(acc) => acc + l,
-                None => l,
-            });
-        }
-        let loss = loss.expect("two critics");
-        let grads = GradientsParams::from_grads(loss.backward(), &critic);
-        let critic = if opt_is_cost {
-            self.cost_opt.step(self.cfg.critic_lr, critic, grads)
-        } else {
-            self.critic_opt.step(self.cfg.critic_lr, critic, grads)
+            let host = (scalar(td.clone()), scalar(gap.clone()));
+            (td + (gap - offset as f32) * weight as f32, host)
         };
+        let opt = if opt_is_cost { &mut self.cost_opt } else { &mut self.critic_opt };
+        let (critic, parts) = opt.step(self.cfg.critic_lr, critic, None, member_loss);
+        let td_sum: f64 = parts.iter().map(|p| p.0).sum();
+        let gaps: Vec<f64> = parts.iter().map(|p| p.1).collect();
         let dual_tuned = !opt_is_cost || self.cfg.cost_regularizer == CostRegularizer::Released;
         if dual_tuned {
             let g: f64 = gaps.iter().map(|d| -0.5 * alpha * (d - gap_target)).sum();

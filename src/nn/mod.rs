@@ -388,6 +388,15 @@ impl From<TanhGaussianActor> for Actor {
 /// `max_norm` (PyTorch's `clip_grad_norm_`; burn's own clipping is per tensor). Returns the norm
 /// before clipping. Parameters are visited with their rank, so weights and biases both count.
 pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_norm: f32) -> f32 {
+    let norm = squared_grad_norm(grads, module).sqrt();
+    if norm > max_norm && norm.is_finite() {
+        scale_grads(grads, module, max_norm / (norm + 1e-6));
+    }
+    norm
+}
+
+/// Σ‖g‖² over `module`'s parameters that have a gradient in `grads`.
+fn squared_grad_norm<M: Module>(grads: &GradientsParams, module: &M) -> f32 {
     struct SquaredNorm<'a> {
         grads: &'a GradientsParams,
         total: f32,
@@ -399,6 +408,13 @@ pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_
             }
         }
     }
+    let mut norm = SquaredNorm { grads, total: 0.0 };
+    module.visit(&mut norm);
+    norm.total
+}
+
+/// Multiplies the gradients of `module`'s parameters by `scale`.
+fn scale_grads<M: Module>(grads: &mut GradientsParams, module: &M, scale: f32) {
     struct Scale<'a> {
         grads: &'a mut GradientsParams,
         scale: f32,
@@ -410,13 +426,85 @@ pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_
             }
         }
     }
-    let mut norm = SquaredNorm { grads, total: 0.0 };
-    module.visit(&mut norm);
-    let norm = norm.total.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        module.visit(&mut Scale { grads, scale: max_norm / (norm + 1e-6) });
+    module.visit(&mut Scale { grads, scale });
+}
+
+/// Adam for an ensemble whose members have separate losses: one optimizer per member, and each
+/// member's forward, backward and step run as a rayon task of its own, so on two cores twin
+/// critics train side by side (burn's kernels alone gain little from a second core at these
+/// sizes; `cargo bench --bench nn` measures both). Adam is elementwise, so per-member optimizers
+/// equal one over the whole ensemble; a global-norm clip is taken over all members together, as
+/// one optimizer would. Each member's work is sequential and seeded inputs are built before, so
+/// results do not depend on the thread count.
+pub struct EnsembleAdam {
+    opts: Vec<burn::optim::ModuleOptimizer>,
+}
+
+impl Default for EnsembleAdam {
+    fn default() -> Self {
+        Self::new()
     }
-    norm
+}
+
+impl EnsembleAdam {
+    /// One Adam per member (ε as PyTorch's), made on the first step for as many members as the
+    /// ensemble has.
+    pub fn new() -> Self {
+        Self { opts: Vec::new() }
+    }
+
+    /// One Adam step of every member on its own loss: `loss(i, member)` returns the scalar loss
+    /// and whatever the caller wants back from that member (host values, for logging).
+    pub fn step<T: Send>(
+        &mut self,
+        lr: f64,
+        ensemble: QEnsemble,
+        max_grad_norm: Option<f32>,
+        loss: impl Fn(usize, &Mlp) -> (Tensor<1>, T) + Sync,
+    ) -> (QEnsemble, Vec<T>) {
+        use rayon::prelude::*;
+        while self.opts.len() < ensemble.nets.len() {
+            self.opts.push(burn::optim::AdamConfig::new().with_epsilon(1e-8).init());
+        }
+        let mut members: Vec<(Mlp, GradientsParams, T)> = ensemble
+            .nets
+            .into_par_iter()
+            .enumerate()
+            .map(|(i, net)| {
+                let (l, extra) = loss(i, &net);
+                let grads = GradientsParams::from_grads(l.backward(), &net);
+                (net, grads, extra)
+            })
+            .collect();
+        if let Some(c) = max_grad_norm {
+            let norm = members.iter().map(|(n, g, _)| squared_grad_norm(g, n)).sum::<f32>().sqrt();
+            if norm > c && norm.is_finite() {
+                for (n, g, _) in &mut members {
+                    scale_grads(g, n, c / (norm + 1e-6));
+                }
+            }
+        }
+        let (nets, extras): (Vec<Mlp>, Vec<T>) = members
+            .into_par_iter()
+            .zip(self.opts.par_iter_mut())
+            .map(|((net, grads, extra), opt)| (opt.step(lr, net, grads), extra))
+            .unzip();
+        (QEnsemble { nets }, extras)
+    }
+}
+
+/// A member loss for [`EnsembleAdam`]: `scale`·mean (Q(x) − y)² of the member on rows `x`
+/// (state-action rows) against the targets `y`, and its value on the host.
+pub fn member_mse<'a>(
+    x: &'a Tensor<2>,
+    y: &'a Tensor<2>,
+    scale: f32,
+) -> impl Fn(usize, &Mlp) -> (Tensor<1>, f64) + Sync + 'a {
+    move |_, net| {
+        let l = (net.forward(x.clone()) - y.clone()).powi_scalar(2).mean() * scale;
+        let v = values(l.clone())[0] as f64;
+        (l, v)
+    }
 }
 
 /// Running mean and variance of observations (Welford), applied on the host before upload.
