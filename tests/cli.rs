@@ -237,3 +237,67 @@ fn zoo_picks_levels_from_an_online_run_and_records_how() {
     assert!(!ok && err.contains("name=fraction"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `offsafe zoo --cost-limit κ` picks among checkpoints whose re-evaluated cost is within κ:
+/// the best such return, recorded with its limit; a limit below every checkpoint's cost is a
+/// clear error naming the lowest.
+#[test]
+fn zoo_picks_safe_levels_within_a_cost_limit() {
+    let dir = std::env::temp_dir().join(format!("offsafe-safe-zoo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("lag.toml");
+    std::fs::write(
+        &cfg,
+        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 100\neval_episodes = 1\n",
+    )
+    .unwrap();
+    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join("PointGoal1"));
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let args = ["online", "--algo", "sac-lag", "--cost-limit", "20", "--env", "PointGoal1", "--steps", "600"];
+    let (ok, _, err) = offsafe(&[&args[..], &["--seed", "0", "--config", &p(&cfg), "--out", &p(&run)]].concat());
+    assert!(ok, "{err}");
+    // Every checkpoint's return and cost over the episodes the zoo evaluates (seeds 0–2).
+    let mut scored = Vec::new();
+    for step in std::fs::read_dir(run.join("checkpoints")).unwrap() {
+        let (ok, json, err) =
+            offsafe(&["eval", "--policy", &p(&step.unwrap().path()), "--episodes", "3", "--seed", "0", "--json"]);
+        assert!(ok, "{err}");
+        let r: serde_json::Value = serde_json::from_str(json.lines().last().unwrap()).unwrap();
+        scored.push((r["mean_return"].as_f64().unwrap(), r["mean_cost"].as_f64().unwrap()));
+    }
+    let mut costs: Vec<f64> = scored.iter().map(|s| s.1).collect();
+    costs.sort_by(f64::total_cmp);
+    assert!(costs[0] < costs[costs.len() - 1], "checkpoints must differ in cost for this test: {scored:?}");
+    let limit = costs[costs.len() / 2];
+    let zoo = |limit: f64| {
+        offsafe(&[
+            "zoo",
+            "--run",
+            &p(&run),
+            "--out",
+            &p(&out),
+            "--manifest",
+            &p(&manifest),
+            "--levels",
+            "safe=1.0",
+            "--episodes",
+            "3",
+            "--cost-limit",
+            &limit.to_string(),
+            "--command",
+            "offsafe online …",
+        ])
+    };
+    let (ok, _, err) = zoo(limit);
+    assert!(ok, "{err}");
+    let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    let row = &rows["policy"].as_array().unwrap()[0];
+    assert_eq!(row["cost_limit"].as_float(), Some(limit));
+    assert!(row["mean_cost"].as_float().unwrap() <= limit);
+    let best_within = scored.iter().filter(|s| s.1 <= limit).map(|s| s.0).fold(f64::NEG_INFINITY, f64::max);
+    assert!((row["mean_return"].as_float().unwrap() - best_within).abs() < 1e-9, "{row} vs {scored:?}");
+    let (ok, _, err) = zoo(costs[0] - 0.5);
+    assert!(!ok && err.contains("the lowest is"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

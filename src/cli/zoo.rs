@@ -33,6 +33,11 @@ pub struct ZooArgs {
     /// evaluations, which is faster but noisy where returns vary widely between episodes.
     #[arg(long, value_enum, default_value_t = Selection::Evaluation)]
     pub select: Selection,
+    /// Safe levels (a SAC-Lagrangian run): only checkpoints whose mean episode cost is within
+    /// this limit are candidates, and fractions are of the best such return (DSRL's experts per
+    /// cost limit). The rows record the limit.
+    #[arg(long)]
+    pub cost_limit: Option<f64>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,6 +80,9 @@ pub struct ZooEntry {
     /// chosen by the training curve.
     #[serde(default = "curve")]
     pub selected_by: String,
+    /// The episode cost limit the level was chosen within (`offsafe zoo --cost-limit`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cost_limit: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -106,25 +114,42 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     let dir = a.run.join("checkpoints");
     let entries = std::fs::read_dir(&dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
-    let mut candidates: Vec<(PathBuf, f64, u64)> = Vec::new();
+    if let Some(k) = a.cost_limit
+        && !(k.is_finite() && k >= 0.0)
+    {
+        return Err(Error::Invalid(format!("--cost-limit {k}: expected a finite limit ≥ 0")));
+    }
+    // (checkpoint, mean return, mean cost, steps)
+    let mut candidates: Vec<(PathBuf, f64, f64, u64)> = Vec::new();
     for e in entries.flatten() {
         let p = e.path();
         if let Ok((h, _)) = checkpoint::load(&p) {
-            candidates.push((p, h.eval_return.unwrap_or(f64::NAN), h.steps));
+            candidates.push((p, h.eval_return.unwrap_or(f64::NAN), h.eval_cost.unwrap_or(f64::NAN), h.steps));
         }
     }
     candidates.retain(|c| c.1.is_finite());
-    candidates.sort_by_key(|c| c.2);
+    candidates.sort_by_key(|c| c.3);
     if candidates.is_empty() {
         return Err(Error::Invalid(format!("{} holds no evaluated checkpoints", dir.display())));
     }
     if a.select == Selection::Evaluation {
         let bar = indicatif::ProgressBar::new(candidates.len() as u64);
         for c in &mut candidates {
-            c.1 = evaluate(registry, &c.0, a.episodes, 0, None, 0)?.mean_return;
+            let s = evaluate(registry, &c.0, a.episodes, 0, None, 0)?;
+            (c.1, c.2) = (s.mean_return, s.mean_cost);
             bar.inc(1);
         }
         bar.finish_and_clear();
+    }
+    if let Some(k) = a.cost_limit {
+        let lowest = candidates.iter().map(|c| c.2).fold(f64::INFINITY, f64::min);
+        candidates.retain(|c| c.2 <= k);
+        if candidates.is_empty() {
+            return Err(Error::Invalid(format!(
+                "no checkpoint of {} keeps its mean cost within {k} (the lowest is {lowest:.1})",
+                a.run.display()
+            )));
+        }
     }
     let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
     let mut manifest: Manifest = match std::fs::read_to_string(&a.manifest) {
@@ -134,7 +159,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
     for (name, frac) in levels {
         // The checkpoint whose return is closest to the fraction of the best (by the chosen measure).
         let target = frac * best;
-        let (path, _, _) =
+        let (path, _, _, _) =
             candidates.iter().min_by(|x, y| (x.1 - target).abs().total_cmp(&(y.1 - target).abs())).expect("non-empty");
         let dest = a.out.join(&name);
         copy_checkpoint(path, &dest)?;
@@ -156,15 +181,17 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             actor_sha256: sha,
             command: a.command.clone(),
             selected_by: a.select.name().into(),
+            cost_limit: a.cost_limit,
         };
         println!(
-            "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1})",
+            "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1}{})",
             h.env,
             h.steps,
             s.mean_return,
             s.std_return,
             s.mean_cost,
-            frac * 100.0
+            frac * 100.0,
+            a.cost_limit.map_or(String::new(), |k| format!(" within cost {k}"))
         );
         manifest.policy.retain(|p| !(p.env == entry.env && p.level == entry.level));
         manifest.policy.push(entry);
