@@ -2,7 +2,8 @@
 //! shared/specs/peer-performance.md (one thread: Q-net 310 updates/s, CQL 5.6 updates/s).
 //!
 //! - Q-net: 62→256→256→256→1, batch 256, MSE to random targets, Adam.
-//! - SAC: a full SAC update (twin 2×256 critics, tanh-Gaussian actor, temperature, Polyak), obs 60, act 2.
+//! - SAC: a full SAC update (twin 2×256 critics, tanh-Gaussian actor, temperature, Polyak), obs 60, act 2;
+//!   with `concurrent_actor` the actor steps beside the critics.
 //! - Twin critics, SAC-sized (2×256, 256 rows) and CQL-sized (3×256 over 256 × 31 state-action
 //!   rows: 1 data + 30 sampled actions per state, the bulk of a CQL update): forward, backward and
 //!   Adam as one graph, or side by side (`EnsembleAdam`: each member on its own rayon task).
@@ -76,9 +77,9 @@ fn twin_critic_update(rows: usize, hidden: &'static [usize], side_by_side: bool)
     }
 }
 
-fn sac_update() -> impl FnMut() {
+fn sac_update(concurrent_actor: bool) -> impl FnMut() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-    let mut agent = Sac::new(60, 2, SacConfig::default(), 0);
+    let mut agent = Sac::new(60, 2, SacConfig { concurrent_actor, ..SacConfig::default() }, 0);
     let n = 256;
     let batch = Batch {
         n,
@@ -104,9 +105,10 @@ fn main() {
         "update", "1 thread/s", "2 threads/s", "2t / 1t", "PyTorch 1 thread"
     );
     type Case = (&'static str, fn() -> Box<dyn FnMut()>, &'static str);
-    let cases: [Case; 6] = [
+    let cases: [Case; 7] = [
         ("Q-net 62→256³→1, batch 256", || Box::new(qnet_update()), "310"),
-        ("SAC update (obs 60, act 2)", || Box::new(sac_update()), "—"),
+        ("SAC update (obs 60, act 2)", || Box::new(sac_update(false)), "—"),
+        ("SAC update, concurrent actor", || Box::new(sac_update(true)), "—"),
         ("SAC twin critic, one graph", || Box::new(twin_critic_update(256, &[256, 256], false)), "—"),
         ("SAC twin critic, side by side", || Box::new(twin_critic_update(256, &[256, 256], true)), "—"),
         (
@@ -132,10 +134,12 @@ fn main() {
         }
         println!("{name:<30} {:>12.1} {:>12.1} {:>9.2}× {:>16}", r[0], r[1], r[1] / r[0], torch);
         // The gain that counts: side by side on two threads against one graph on one.
-        if name.ends_with("one graph") {
+        if name.ends_with("one graph") || name.starts_with("SAC update (") {
             one_graph_1t = r[0];
         } else if name.ends_with("side by side") {
             println!("{:<30} {:>38.2}×", "  side by side 2t / one graph 1t", r[1] / one_graph_1t);
+        } else if name.ends_with("concurrent actor") {
+            println!("{:<30} {:>38.2}×", "  concurrent 2t / default 1t", r[1] / one_graph_1t);
         }
     }
 }

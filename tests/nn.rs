@@ -336,3 +336,41 @@ fn members_side_by_side_equal_one_optimizer_over_the_ensemble() {
         assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "side by side {p} vs one optimizer {q}");
     }
 }
+
+/// With `concurrent_actor` the actor steps against the critics as they were before the update:
+/// with frozen critics (critic_lr = 0) both orders give the same actor bit for bit; with moving
+/// critics they differ.
+#[test]
+fn concurrent_actor_steps_against_the_critics_before_their_update() {
+    use offsafe::algorithms::replay::Batch;
+    use offsafe::algorithms::sac::Sac;
+    let (n, od, ad) = (16, 4, 2);
+    let f = |k: usize, m: usize| (0..k).map(|i| ((i * m) % 23) as f32 / 11.0 - 1.0).collect::<Vec<f32>>();
+    let batch = Batch {
+        n,
+        obs: f(n * od, 7),
+        act: f(n * ad, 5),
+        rew: f(n, 3),
+        cost: f(n, 2).iter().map(|c| c.abs()).collect(),
+        next_obs: f(n * od, 11),
+        terminal: vec![0.0; n],
+    };
+    let probe = tensor2(f(n * od, 13), n, od, &base_device());
+    let run = |concurrent_actor: bool, critic_lr: f64| {
+        let cfg = SacConfig {
+            hidden: vec![8, 8],
+            cost_limit: Some(1.0),
+            lambda_init: 0.5,
+            critic_lr,
+            concurrent_actor,
+            ..SacConfig::default()
+        };
+        let mut agent = Sac::new(od, ad, cfg, 4);
+        for _ in 0..3 {
+            agent.update(&batch);
+        }
+        values(agent.actor.valid().mean_action(probe.clone()))
+    };
+    assert_eq!(run(true, 0.0), run(false, 0.0));
+    assert_ne!(run(true, 1e-2), run(false, 1e-2), "the actor must see different critics");
+}

@@ -66,6 +66,11 @@ pub struct SacConfig {
     /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
     /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
     pub pessimistic_cost: bool,
+    /// The actor steps against the critics as they were before this update, at the same time
+    /// as they step (the original SAC code's order, Haarnoja et al.'s TF1 release), so on two
+    /// cores it runs beside them; false: after them, against the updated critics (CleanRL's and
+    /// softlearning's order, the default).
+    pub concurrent_actor: bool,
     pub normalize_observations: bool,
 }
 
@@ -93,6 +98,7 @@ impl Default for SacConfig {
             pid: None,
             lambda_start: 0,
             pessimistic_cost: true,
+            concurrent_actor: false,
             normalize_observations: false,
         }
     }
@@ -224,14 +230,51 @@ impl Sac {
         }
     }
 
-    /// One SAC (or SAC-Lag) update: targets, the critics (their members side by side), then the
-    /// actor against the updated critics.
+    /// One SAC (or SAC-Lag) update: targets, the critics (their members side by side) and the
+    /// actor (after the critics, or beside them with `concurrent_actor`), the temperature, and
+    /// the Polyak targets.
     pub fn update(&mut self, b: &Batch) -> UpdateStats {
         let alpha = self.alpha() as f32;
         let mut stats = UpdateStats { alpha: alpha as f64, ..Default::default() };
         let (obs, x, y, yc) = self.targets(b, alpha);
-        self.update_critics(&x, &y, yc.as_ref(), &mut stats);
-        self.update_actor(obs, alpha, &mut stats);
+        let noise = self.noise(b.n, false);
+        let lambda = self.lagrange.as_ref().map(|l| l.lambda as f32);
+        let (cfg, actor) = (&self.cfg, self.actor.clone());
+        let (critic_opt, cost_opt, actor_opt) = (&mut self.critic_opt, &mut self.cost_opt, &mut self.actor_opt);
+        let (critics, (actor, actor_loss, mean_logp)) = if cfg.concurrent_actor {
+            // Untracked copies: the actor's graph then shares no node with the critics' own.
+            let frozen = self.critic.clone().no_grad();
+            let frozen_cost = self.cost_critic.clone().map(|c| c.no_grad());
+            let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
+            rayon::join(
+                || update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref()),
+                || actor_step(cfg, actor_opt, actor, &frozen, frozen_cost.as_ref().zip(lambda), obs, noise, alpha),
+            )
+        } else {
+            let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
+            let critics = update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref());
+            let cost = critics.1.as_ref().map(|c| &c.0).zip(lambda);
+            let out = actor_step(cfg, actor_opt, actor, &critics.0.0, cost, obs, noise, alpha);
+            (critics, out)
+        };
+        let ((critic, critic_loss), cost) = critics;
+        (self.critic, stats.critic_loss) = (critic, critic_loss);
+        if let Some((cc, loss)) = cost {
+            (self.cost_critic, stats.cost_critic_loss) = (Some(cc), loss);
+        }
+        (self.actor, stats.actor_loss) = (actor, actor_loss);
+
+        // Temperature: ∂/∂log α of −log α·(log π + H̄) averaged over the batch.
+        stats.entropy = -mean_logp;
+        let target_entropy = -(self.act_dim as f64);
+        self.alpha_opt.step(&mut self.log_alpha, -(mean_logp + target_entropy));
+
+        // Polyak targets.
+        let tau = self.cfg.tau as f32;
+        self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
+        if let (Some(cc), Some(ct)) = (&self.cost_critic, self.cost_target.take()) {
+            self.cost_target = Some(ct.soft_update(&cc.valid(), tau));
+        }
         stats
     }
 
@@ -265,59 +308,62 @@ impl Sac {
         let x = Tensor::cat(vec![obs.clone(), act], 1);
         (obs, x, y, yc)
     }
+}
 
-    /// Reward and cost critics: every member regresses on its own, side by side (EnsembleAdam).
-    fn update_critics(&mut self, x: &Tensor<2>, y: &Tensor<2>, yc: Option<&Tensor<2>>, stats: &mut UpdateStats) {
-        let (lr, clip) = (self.cfg.critic_lr, self.cfg.max_grad_norm);
-        let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
-        let (critic_opt, cost_opt) = (&mut self.critic_opt, &mut self.cost_opt);
-        let ((critic, losses), cost) = rayon::join(
-            || critic_opt.step(lr, critic, clip, member_mse(x, y, 0.5)),
-            || match (cost_critic, yc) {
-                (Some(cc), Some(yc)) => Some(cost_opt.step(lr, cc, clip, member_mse(x, yc, 0.5))),
-                _ => None,
-            },
-        );
-        self.critic = critic;
-        stats.critic_loss = losses.iter().sum();
-        if let Some((cc, losses)) = cost {
-            self.cost_critic = Some(cc);
-            stats.cost_critic_loss = losses.iter().sum();
-        }
+/// Reward and cost critics: every member regresses on its own, side by side (EnsembleAdam).
+/// Returns each critic with its loss.
+#[allow(clippy::too_many_arguments)]
+fn update_critics(
+    cfg: &SacConfig,
+    critic_opt: &mut EnsembleAdam,
+    cost_opt: &mut EnsembleAdam,
+    critic: QEnsemble,
+    cost_critic: Option<QEnsemble>,
+    x: &Tensor<2>,
+    y: &Tensor<2>,
+    yc: Option<&Tensor<2>>,
+) -> ((QEnsemble, f64), Option<(QEnsemble, f64)>) {
+    let (lr, clip) = (cfg.critic_lr, cfg.max_grad_norm);
+    let ((critic, losses), cost) = rayon::join(
+        || critic_opt.step(lr, critic, clip, member_mse(x, y, 0.5)),
+        || match (cost_critic, yc) {
+            (Some(cc), Some(yc)) => {
+                let (cc, losses) = cost_opt.step(lr, cc, clip, member_mse(x, yc, 0.5));
+                Some((cc, losses.iter().sum()))
+            }
+            _ => None,
+        },
+    );
+    ((critic, losses.iter().sum()), cost)
+}
+
+/// The actor's step on L_π = mean(α·log π(ã|s) − min Q(s, ã) + λ·Q_c(s, ã)) against `critic`
+/// and, for SAC-Lag, the cost critic with its λ. Returns the actor, L_π and mean log π.
+#[allow(clippy::too_many_arguments)]
+fn actor_step(
+    cfg: &SacConfig,
+    opt: &mut ModuleOptimizer,
+    actor: TanhGaussianActor,
+    critic: &QEnsemble,
+    cost: Option<(&QEnsemble, f32)>,
+    obs: Tensor<2>,
+    noise: Tensor<2>,
+    alpha: f32,
+) -> (TanhGaussianActor, f64, f64) {
+    let (a_new, logp) = actor.sample(obs.clone(), noise);
+    let q = critic.min(obs.clone(), a_new.clone());
+    let mut loss = (logp.clone() * alpha - q).mean();
+    if let Some((cc, lambda)) = cost {
+        loss = loss + cost_estimate(cc, cfg.pessimistic_cost, obs, a_new).mean() * lambda;
     }
-
-    /// The actor, the temperature and the Polyak targets.
-    fn update_actor(&mut self, obs: Tensor<2>, alpha: f32, stats: &mut UpdateStats) {
-        let n = obs.dims()[0];
-        let noise = self.noise(n, false);
-        let (a_new, logp) = self.actor.sample(obs.clone(), noise);
-        let q = self.critic.min(obs.clone(), a_new.clone());
-        let mut loss = (logp.clone() * alpha - q).mean();
-        if let (Some(cc), Some(lag)) = (&self.cost_critic, &self.lagrange) {
-            loss = loss + cost_estimate(cc, self.cfg.pessimistic_cost, obs, a_new).mean() * lag.lambda as f32;
-        }
-        stats.actor_loss = values(loss.clone())[0] as f64;
-        let logp_host = values(logp.detach());
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.actor);
-        if let Some(c) = self.cfg.max_grad_norm {
-            clip_global_norm(&mut grads, &self.actor, c);
-        }
-        self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
-
-        // Temperature: ∂/∂log α of −log α·(log π + H̄) averaged over the batch.
-        let mean_logp = logp_host.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
-        stats.entropy = -mean_logp;
-        let target_entropy = -(self.act_dim as f64);
-        let grad = -(mean_logp + target_entropy);
-        self.alpha_opt.step(&mut self.log_alpha, grad);
-
-        // Polyak targets.
-        let tau = self.cfg.tau as f32;
-        self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
-        if let (Some(cc), Some(ct)) = (&self.cost_critic, self.cost_target.take()) {
-            self.cost_target = Some(ct.soft_update(&cc.valid(), tau));
-        }
+    let loss_value = values(loss.clone())[0] as f64;
+    let logp_host = values(logp.detach());
+    let mean_logp = logp_host.iter().map(|&v| v as f64).sum::<f64>() / logp_host.len().max(1) as f64;
+    let mut grads = GradientsParams::from_grads(loss.backward(), &actor);
+    if let Some(c) = cfg.max_grad_norm {
+        clip_global_norm(&mut grads, &actor, c);
     }
+    (opt.step(cfg.actor_lr, actor, grads), loss_value, mean_logp)
 }
 
 /// One row of the learning curve.
