@@ -1,5 +1,6 @@
 //! The `offsafe` binary end to end: listings, rollouts, JSON output and error messages.
 
+use std::path::PathBuf;
 use std::process::Command;
 
 fn offsafe(args: &[&str]) -> (bool, String, String) {
@@ -156,35 +157,35 @@ fn a_closed_pipe_ends_the_output_quietly() {
     assert!(!err.contains("panicked"), "{err}");
 }
 
-#[test]
-fn zoo_picks_levels_from_an_online_run_and_records_how() {
-    let dir = std::env::temp_dir().join(format!("offsafe-zoo-{}", std::process::id()));
+/// A 600-step `offsafe online` run with a tiny network, evaluated every `eval_every` steps, in a
+/// fresh temp folder: returns (folder, run, manifest path, zoo output folder).
+fn tiny_online_run(
+    tag: &str,
+    algo: &[&str],
+    env: &str,
+    seed: &str,
+    eval_every: u32,
+) -> (PathBuf, PathBuf, PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("offsafe-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let cfg = dir.join("sac.toml");
-    std::fs::write(
-        &cfg,
-        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 150\neval_episodes = 1\n",
-    )
-    .unwrap();
-    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join("Hopper"));
+    let text = format!(
+        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = {eval_every}\neval_episodes = 1\n"
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join(env));
     let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let (ok, _, err) = offsafe(&[
-        "online",
-        "--algo",
-        "sac",
-        "--env",
-        "Hopper",
-        "--steps",
-        "600",
-        "--seed",
-        "1",
-        "--config",
-        &p(&cfg),
-        "--out",
-        &p(&run),
-    ]);
+    let rest = ["--env", env, "--steps", "600", "--seed", seed, "--config", &p(&cfg), "--out", &p(&run)];
+    let (ok, _, err) = offsafe(&[&["online"], algo, &rest[..]].concat());
     assert!(ok, "{err}");
+    (dir, run, manifest, out)
+}
+
+#[test]
+fn zoo_picks_levels_from_an_online_run_and_records_how() {
+    let (dir, run, manifest, out) = tiny_online_run("zoo", &["--algo", "sac"], "Hopper", "1", 150);
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let zoo = |select: &str, levels: &str| {
         offsafe(&[
             "zoo",
@@ -243,20 +244,9 @@ fn zoo_picks_levels_from_an_online_run_and_records_how() {
 /// clear error naming the lowest.
 #[test]
 fn zoo_picks_safe_levels_within_a_cost_limit() {
-    let dir = std::env::temp_dir().join(format!("offsafe-safe-zoo-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("lag.toml");
-    std::fs::write(
-        &cfg,
-        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 100\neval_episodes = 1\n",
-    )
-    .unwrap();
-    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join("PointGoal1"));
+    let algo = ["--algo", "sac-lag", "--cost-limit", "20"];
+    let (dir, run, manifest, out) = tiny_online_run("safe-zoo", &algo, "PointGoal1", "0", 100);
     let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let args = ["online", "--algo", "sac-lag", "--cost-limit", "20", "--env", "PointGoal1", "--steps", "600"];
-    let (ok, _, err) = offsafe(&[&args[..], &["--seed", "0", "--config", &p(&cfg), "--out", &p(&run)]].concat());
-    assert!(ok, "{err}");
     // Every checkpoint's return and cost over the episodes the zoo evaluates (seeds 0–2).
     let mut scored = Vec::new();
     for step in std::fs::read_dir(run.join("checkpoints")).unwrap() {

@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::ScalarAdam;
-use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar};
+use super::offline::{Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress_both, repeat_rows, scalar};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device};
 
@@ -128,12 +128,13 @@ impl OfflineAlgorithm for CCrr {
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
         let b = data.batch(&idx, rs, cs, dt, &device);
-        // Reward and cost critics, all four members side by side.
-        let (lr, critic, cost_critic) = (self.cfg.critic_lr, self.critic.clone(), self.cost_critic.clone());
-        let (critic_opt, cost_opt) = (&mut self.critic_opt, &mut self.cost_opt);
-        let ((critic, critic_loss), (cost_critic, cost_loss)) = rayon::join(
-            || regress(critic_opt, lr, critic, &b.obs, &b.actions, &y, 1.0),
-            || regress(cost_opt, lr, cost_critic, &b.obs, &b.actions, &yc, 1.0),
+        let ((critic, critic_loss), (cost_critic, cost_loss)) = regress_both(
+            (&mut self.critic_opt, &mut self.cost_opt),
+            self.cfg.critic_lr,
+            self.critic.clone(),
+            self.cost_critic.clone(),
+            (&b.obs, &b.actions),
+            (&y, &yc),
         );
         (self.critic, self.cost_critic) = (critic, cost_critic);
 

@@ -237,6 +237,22 @@ pub fn regress(
     (critic, losses.iter().sum())
 }
 
+/// The safe learners' reward and cost critics regressed at once, all members side by side:
+/// returns each updated critic with its loss.
+pub fn regress_both(
+    (critic_opt, cost_opt): (&mut EnsembleAdam, &mut EnsembleAdam),
+    lr: f64,
+    critic: QEnsemble,
+    cost_critic: QEnsemble,
+    (obs, act): (&Tensor<2>, &Tensor<2>),
+    (y, yc): (&Tensor<2>, &Tensor<2>),
+) -> ((QEnsemble, f64), (QEnsemble, f64)) {
+    rayon::join(
+        || regress(critic_opt, lr, critic, obs, act, y, 1.0),
+        || regress(cost_opt, lr, cost_critic, obs, act, yc, 1.0),
+    )
+}
+
 /// One Adam step on `module` from the gradients of `loss`, optionally clipping their global norm.
 pub fn descend<M: Module>(
     opt: &mut ModuleOptimizer,
