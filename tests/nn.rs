@@ -374,3 +374,32 @@ fn concurrent_actor_steps_against_the_critics_before_their_update() {
     assert_eq!(run(true, 0.0), run(false, 0.0));
     assert_ne!(run(true, 1e-2), run(false, 1e-2), "the actor must see different critics");
 }
+
+/// `alpha_min` floors the temperature: where automatic tuning drives α down (the policy's
+/// entropy is above the target), it stops at the floor, and without one it goes below.
+#[test]
+fn alpha_min_floors_the_temperature() {
+    use offsafe::algorithms::replay::Batch;
+    use offsafe::algorithms::sac::Sac;
+    let (n, od, ad) = (16, 3, 2);
+    let batch = Batch {
+        n,
+        obs: (0..n * od).map(|i| (i % 7) as f32 / 7.0).collect(),
+        act: vec![0.0; n * ad],
+        rew: vec![0.0; n],
+        cost: vec![0.0; n],
+        next_obs: (0..n * od).map(|i| (i % 5) as f32 / 5.0).collect(),
+        terminal: vec![0.0; n],
+    };
+    let run = |alpha_min: Option<f64>| {
+        let cfg = SacConfig { hidden: vec![8], alpha_lr: 0.1, initial_alpha: 0.5, alpha_min, ..SacConfig::default() };
+        let mut agent = Sac::new(od, ad, cfg, 0);
+        for _ in 0..50 {
+            agent.update(&batch);
+        }
+        agent.alpha()
+    };
+    let (free, floored) = (run(None), run(Some(0.2)));
+    assert!(free < 0.2, "an untrained actor's entropy is above −dim(A): α should fall, got {free}");
+    assert!((floored - 0.2).abs() < 1e-9, "{floored}");
+}

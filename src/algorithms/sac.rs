@@ -49,6 +49,9 @@ pub struct SacConfig {
     /// Uniform random actions for this many env steps before learning starts.
     pub learning_starts: u64,
     pub initial_alpha: f64,
+    /// A floor under the temperature (None: none). On PointGoal1 α falls to ≈ 0.001 and the
+    /// nearly deterministic SAC-Lag policy can stall inside a hazard; a floor keeps it exploring.
+    pub alpha_min: Option<f64>,
     /// Global gradient-norm clip (None: off).
     pub max_grad_norm: Option<f32>,
     pub num_envs: usize,
@@ -88,6 +91,7 @@ impl Default for SacConfig {
             buffer_size: 1_000_000,
             learning_starts: 5_000,
             initial_alpha: 1.0,
+            alpha_min: None,
             max_grad_norm: None,
             num_envs: 1,
             eval_every: 10_000,
@@ -268,6 +272,9 @@ impl Sac {
         stats.entropy = -mean_logp;
         let target_entropy = -(self.act_dim as f64);
         self.alpha_opt.step(&mut self.log_alpha, -(mean_logp + target_entropy));
+        if let Some(floor) = self.cfg.alpha_min {
+            self.log_alpha = self.log_alpha.max(floor.max(1e-12).ln());
+        }
 
         // Polyak targets.
         let tau = self.cfg.tau as f32;
