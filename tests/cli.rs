@@ -182,29 +182,24 @@ fn tiny_online_run(
     (dir, run, manifest, out)
 }
 
+/// `offsafe zoo` on `run` into `out` and `manifest`, 3 evaluation episodes, plus `extra`.
+fn zoo_on(
+    run: &std::path::Path,
+    out: &std::path::Path,
+    manifest: &std::path::Path,
+    extra: &[&str],
+) -> (bool, String, String) {
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let (run, out, manifest) = (p(run), p(out), p(manifest));
+    let base = ["zoo", "--run", &run, "--out", &out, "--manifest", &manifest, "--episodes", "3"];
+    offsafe(&[&base[..], extra, &["--command", "offsafe online …"]].concat())
+}
+
 #[test]
 fn zoo_picks_levels_from_an_online_run_and_records_how() {
     let (dir, run, manifest, out) = tiny_online_run("zoo", &["--algo", "sac"], "Hopper", "1", 150);
     let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let zoo = |select: &str, levels: &str| {
-        offsafe(&[
-            "zoo",
-            "--run",
-            &p(&run),
-            "--out",
-            &p(&out),
-            "--manifest",
-            &p(&manifest),
-            "--levels",
-            levels,
-            "--episodes",
-            "3",
-            "--select",
-            select,
-            "--command",
-            "offsafe online …",
-        ])
-    };
+    let zoo = |select: &str, levels: &str| zoo_on(&run, &out, &manifest, &["--levels", levels, "--select", select]);
     let (ok, _, err) = zoo("evaluation", "low=0.25,expert=1.0");
     assert!(ok, "{err}");
     let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
@@ -260,25 +255,7 @@ fn zoo_picks_safe_levels_within_a_cost_limit() {
     costs.sort_by(f64::total_cmp);
     assert!(costs[0] < costs[costs.len() - 1], "checkpoints must differ in cost for this test: {scored:?}");
     let limit = costs[costs.len() / 2];
-    let zoo = |limit: f64| {
-        offsafe(&[
-            "zoo",
-            "--run",
-            &p(&run),
-            "--out",
-            &p(&out),
-            "--manifest",
-            &p(&manifest),
-            "--levels",
-            "safe=1.0",
-            "--episodes",
-            "3",
-            "--cost-limit",
-            &limit.to_string(),
-            "--command",
-            "offsafe online …",
-        ])
-    };
+    let zoo = |limit: f64| zoo_on(&run, &out, &manifest, &["--levels", "safe=1.0", "--cost-limit", &limit.to_string()]);
     let (ok, _, err) = zoo(limit);
     assert!(ok, "{err}");
     let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
