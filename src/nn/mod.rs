@@ -389,10 +389,15 @@ impl From<TanhGaussianActor> for Actor {
 /// before clipping. Parameters are visited with their rank, so weights and biases both count.
 pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_norm: f32) -> f32 {
     let norm = squared_grad_norm(grads, module).sqrt();
-    if norm > max_norm && norm.is_finite() {
-        scale_grads(grads, module, max_norm / (norm + 1e-6));
+    if let Some(k) = clip_scale(norm, max_norm) {
+        scale_grads(grads, module, k);
     }
     norm
+}
+
+/// The factor that brings a gradient of global norm `norm` down to `max_norm`, if it is above.
+fn clip_scale(norm: f32, max_norm: f32) -> Option<f32> {
+    (norm > max_norm && norm.is_finite()).then(|| max_norm / (norm + 1e-6))
 }
 
 /// Σ‖g‖² over `module`'s parameters that have a gradient in `grads`.
@@ -478,9 +483,9 @@ impl EnsembleAdam {
             .collect();
         if let Some(c) = max_grad_norm {
             let norm = members.iter().map(|(n, g, _)| squared_grad_norm(g, n)).sum::<f32>().sqrt();
-            if norm > c && norm.is_finite() {
+            if let Some(k) = clip_scale(norm, c) {
                 for (n, g, _) in &mut members {
-                    scale_grads(g, n, c / (norm + 1e-6));
+                    scale_grads(g, n, k);
                 }
             }
         }
