@@ -244,18 +244,17 @@ impl Sac {
         let noise = self.noise(b.n, false);
         let lambda = self.lagrange.as_ref().map(|l| l.lambda as f32);
         let (cfg, actor) = (&self.cfg, self.actor.clone());
+        let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
         let (critic_opt, cost_opt, actor_opt) = (&mut self.critic_opt, &mut self.cost_opt, &mut self.actor_opt);
         let (critics, (actor, actor_loss, mean_logp)) = if cfg.concurrent_actor {
             // Untracked copies: the actor's graph then shares no node with the critics' own.
-            let frozen = self.critic.clone().no_grad();
-            let frozen_cost = self.cost_critic.clone().map(|c| c.no_grad());
-            let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
+            let frozen = critic.clone().no_grad();
+            let frozen_cost = cost_critic.clone().map(|c| c.no_grad());
             rayon::join(
                 || update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref()),
                 || actor_step(cfg, actor_opt, actor, &frozen, frozen_cost.as_ref().zip(lambda), obs, noise, alpha),
             )
         } else {
-            let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
             let critics = update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref());
             let cost = critics.1.as_ref().map(|c| &c.0).zip(lambda);
             let out = actor_step(cfg, actor_opt, actor, &critics.0.0, cost, obs, noise, alpha);
