@@ -185,7 +185,7 @@ impl Cql {
         let weight = if self.cfg.lagrange { alpha_prime * self.cfg.cql_alpha } else { self.cfg.cql_alpha } as f32;
         let offset = if self.cfg.lagrange { self.cfg.target_action_gap as f32 } else { 0.0 };
         // Each critic's loss is its own (TD + weighted gap), so the twins update side by side.
-        let member_loss = |_: usize, net: &Mlp| {
+        let member_loss = |net: &Mlp| {
             let q = net.forward(data_rows.clone());
             let q_all = net.forward(x.clone());
             let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);

@@ -359,7 +359,7 @@ impl Voce {
         let data_rows = Tensor::cat(vec![obs.clone(), act.clone()], 1);
         let (regularizer, upper_weight) = (self.cfg.cost_regularizer, self.cfg.cost_upper_bound_weight);
         // Each member's loss is its own (TD + weighted gap): the members update side by side.
-        let member_loss = |_: usize, net: &Mlp| {
+        let member_loss = |net: &Mlp| {
             let q = net.forward(data_rows.clone());
             let q_all = net.forward(x.clone());
             let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);

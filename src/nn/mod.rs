@@ -458,14 +458,14 @@ impl EnsembleAdam {
         Self { opts: Vec::new() }
     }
 
-    /// One Adam step of every member on its own loss: `loss(i, member)` returns the scalar loss
+    /// One Adam step of every member on its own loss: `loss(member)` returns the scalar loss
     /// and whatever the caller wants back from that member (host values, for logging).
     pub fn step<T: Send>(
         &mut self,
         lr: f64,
         ensemble: QEnsemble,
         max_grad_norm: Option<f32>,
-        loss: impl Fn(usize, &Mlp) -> (Tensor<1>, T) + Sync,
+        loss: impl Fn(&Mlp) -> (Tensor<1>, T) + Sync,
     ) -> (QEnsemble, Vec<T>) {
         use rayon::prelude::*;
         while self.opts.len() < ensemble.nets.len() {
@@ -474,9 +474,8 @@ impl EnsembleAdam {
         let mut members: Vec<(Mlp, GradientsParams, T)> = ensemble
             .nets
             .into_par_iter()
-            .enumerate()
-            .map(|(i, net)| {
-                let (l, extra) = loss(i, &net);
+            .map(|net| {
+                let (l, extra) = loss(&net);
                 let grads = GradientsParams::from_grads(l.backward(), &net);
                 (net, grads, extra)
             })
@@ -500,12 +499,8 @@ impl EnsembleAdam {
 
 /// A member loss for [`EnsembleAdam`]: `scale`·mean (Q(x) − y)² of the member on rows `x`
 /// (state-action rows) against the targets `y`, and its value on the host.
-pub fn member_mse<'a>(
-    x: &'a Tensor<2>,
-    y: &'a Tensor<2>,
-    scale: f32,
-) -> impl Fn(usize, &Mlp) -> (Tensor<1>, f64) + Sync + 'a {
-    move |_, net| {
+pub fn member_mse<'a>(x: &'a Tensor<2>, y: &'a Tensor<2>, scale: f32) -> impl Fn(&Mlp) -> (Tensor<1>, f64) + Sync + 'a {
+    move |net| {
         let l = (net.forward(x.clone()) - y.clone()).powi_scalar(2).mean() * scale;
         let v = values(l.clone())[0] as f64;
         (l, v)
