@@ -268,3 +268,36 @@ fn zoo_picks_safe_levels_within_a_cost_limit() {
     assert!(!ok && err.contains("the lowest is"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `init_policy` starts SAC-Lag from a saved SAC policy: while `actor_start` holds the actor,
+/// the run ends with the saved actor byte for byte; once the actor learns, it moves; a policy
+/// saved for another env is refused by name.
+#[test]
+fn sac_lag_fine_tunes_a_saved_policy() {
+    let (dir, run, _, _) = tiny_online_run("warm", &["--algo", "sac"], "PointGoal1", "0", 300);
+    let init = run.join("final");
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let fine_tune = |tag: &str, env: &str, actor_start: u32| {
+        let cfg = dir.join(format!("{tag}.toml"));
+        let text = format!(
+            "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 200\neval_episodes = 1\n\
+             init_policy = {:?}\nactor_start = {actor_start}\n",
+            p(&init)
+        );
+        std::fs::write(&cfg, text).unwrap();
+        let out = dir.join(tag);
+        let args = ["online", "--algo", "sac-lag", "--cost-limit", "5", "--env", env, "--steps", "200", "--seed", "3"];
+        let (ok, _, err) = offsafe(&[&args[..], &["--config", &p(&cfg), "--out", &p(&out)]].concat());
+        (ok, err, out)
+    };
+    let actor = |run: &std::path::Path| std::fs::read(run.join("final/actor.safetensors")).unwrap();
+    let (ok, err, held) = fine_tune("held", "PointGoal1", 1000);
+    assert!(ok, "{err}");
+    assert_eq!(actor(&held), std::fs::read(init.join("actor.safetensors")).unwrap());
+    let (ok, err, moved) = fine_tune("moved", "PointGoal1", 0);
+    assert!(ok, "{err}");
+    assert_ne!(actor(&moved), actor(&held), "100 actor updates should change the saved actor");
+    let (ok, err, _) = fine_tune("other", "CarGoal1", 0);
+    assert!(!ok && err.contains("PointGoal1") && err.contains("CarGoal1"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -75,6 +75,13 @@ pub struct SacConfig {
     /// softlearning's order, the default).
     pub concurrent_actor: bool,
     pub normalize_observations: bool,
+    /// Start from this saved SAC/SAC-Lag policy (a checkpoint folder) instead of a random actor:
+    /// its weights and observation normalizer; it acts from the first step (no uniform random
+    /// phase). DSRL-style safe experts fine-tuned from an unconstrained expert.
+    pub init_policy: Option<String>,
+    /// Env steps during which the actor and temperature stay fixed while the (fresh) critics
+    /// learn the starting policy's values; 0: the actor learns from `learning_starts` on.
+    pub actor_start: u64,
 }
 
 impl Default for SacConfig {
@@ -104,6 +111,8 @@ impl Default for SacConfig {
             pessimistic_cost: true,
             concurrent_actor: false,
             normalize_observations: false,
+            init_policy: None,
+            actor_start: 0,
         }
     }
 }
@@ -170,6 +179,8 @@ pub struct Sac {
     log_alpha: f64,
     alpha_opt: ScalarAdam,
     pub lagrange: Option<Lagrange>,
+    /// While set, `update` steps only the critics (see `SacConfig::actor_start`).
+    pub freeze_actor: bool,
     rng: ChaCha8Rng,
 }
 
@@ -206,6 +217,7 @@ impl Sac {
             log_alpha: cfg.initial_alpha.max(1e-8).ln(),
             alpha_opt: ScalarAdam::new(cfg.alpha_lr),
             lagrange: cfg.cost_limit.map(|_| Lagrange::new(cfg.lambda_init, cfg.lambda_lr, cfg.pid)),
+            freeze_actor: false,
             rng,
             cfg,
         }
@@ -246,6 +258,16 @@ impl Sac {
         let (cfg, actor) = (&self.cfg, self.actor.clone());
         let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
         let (critic_opt, cost_opt, actor_opt) = (&mut self.critic_opt, &mut self.cost_opt, &mut self.actor_opt);
+        if self.freeze_actor {
+            let ((critic, loss), cost) =
+                update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref());
+            (self.critic, stats.critic_loss) = (critic, loss);
+            if let Some((cc, loss)) = cost {
+                (self.cost_critic, stats.cost_critic_loss) = (Some(cc), loss);
+            }
+            self.polyak();
+            return stats;
+        }
         let (critics, (actor, actor_loss, mean_logp)) = if cfg.concurrent_actor {
             // Untracked copies: the actor's graph then shares no node with the critics' own.
             let frozen = critic.clone().no_grad();
@@ -275,13 +297,38 @@ impl Sac {
             self.log_alpha = self.log_alpha.max(floor.max(1e-12).ln());
         }
 
-        // Polyak targets.
+        self.polyak();
+        stats
+    }
+
+    /// Polyak-averages the target critics toward the critics.
+    fn polyak(&mut self) {
         let tau = self.cfg.tau as f32;
         self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
         if let (Some(cc), Some(ct)) = (&self.cost_critic, self.cost_target.take()) {
             self.cost_target = Some(ct.soft_update(&cc.valid(), tau));
         }
-        stats
+    }
+
+    /// Replaces the actor with the saved policy in `dir` (a SAC or SAC-Lag checkpoint for an env
+    /// with these dimensions and this architecture) and returns its observation normalizer.
+    pub fn load_actor(&mut self, dir: &Path, env_id: &str) -> Result<Normalizer> {
+        let (h, actor) = checkpoint::load_on(dir, &self.device)?;
+        let what = format!("init_policy {}", dir.display());
+        if h.env != env_id {
+            return Err(Error::Invalid(format!("{what} was trained on {}, not {env_id}", h.env)));
+        }
+        if (h.observation_dim, h.action_dim) != (self.obs_dim, self.act_dim) || h.hidden != self.cfg.hidden {
+            return Err(Error::Invalid(format!(
+                "{what} is a {}→{:?}→{} actor; this run builds {}→{:?}→{} (set `hidden` to match)",
+                h.observation_dim, h.hidden, h.action_dim, self.obs_dim, self.cfg.hidden, self.act_dim
+            )));
+        }
+        match actor {
+            crate::nn::Actor::Gaussian(a) => self.actor = a,
+            _ => return Err(Error::Invalid(format!("{what} is not a tanh-Gaussian (SAC) actor"))),
+        }
+        Ok(h.normalizer)
     }
 
     /// The batch on the training device (observations, state-action rows) and the reward and
@@ -487,6 +534,9 @@ fn train_inner(
     let space = envs.envs[0].action_space().clone();
     let mut agent = Sac::new(od, ad, cfg.clone(), seed);
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
+    if let Some(dir) = &cfg.init_policy {
+        norm = agent.load_actor(Path::new(dir), env_id)?;
+    }
     let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
     let seeds: Vec<u64> = if rec.is_some() {
@@ -522,7 +572,7 @@ fn train_inner(
     let mut norm_buf = Vec::new();
     while step < steps {
         // Act in every env.
-        let actions: Vec<Vec<f32>> = if step < cfg.learning_starts {
+        let actions: Vec<Vec<f32>> = if step < cfg.learning_starts && cfg.init_policy.is_none() {
             use rand::Rng;
             (0..n_envs).map(|_| (0..ad).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()).collect()
         } else {
@@ -579,6 +629,7 @@ fn train_inner(
         for _ in 0..n_envs {
             step += 1;
             if step > cfg.learning_starts && replay.len() >= cfg.batch_size {
+                agent.freeze_actor = step <= cfg.actor_start;
                 let batch = replay.sample(&mut rng, cfg.batch_size);
                 last = agent.update(&batch);
             }

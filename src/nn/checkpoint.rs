@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use super::{Actor, BcqActor, Normalizer, TanhGaussianActor, base_device};
@@ -81,6 +82,11 @@ fn canonical_safetensors(bytes: &[u8]) -> Result<Vec<u8>> {
 }
 
 pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
+    load_on(dir, &base_device())
+}
+
+/// [`load`] onto `device` (the training device, to go on training a saved actor).
+pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
     let read = |name: &str| {
         let p = dir.join(name);
         std::fs::read(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })
@@ -95,7 +101,6 @@ pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
     if recorded.as_ref().is_some_and(|r| r != &actual) {
         return Err(Error::Invalid(format!("{}: actor.safetensors differs from its manifest", dir.display())));
     }
-    let device = base_device();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
     let bad = |e: burn::store::SafetensorsStoreError| {
@@ -104,12 +109,12 @@ pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
     let (od, ad) = (header.observation_dim, header.action_dim);
     let actor = match &header.actor {
         ActorKind::TanhGaussian => {
-            let mut a = TanhGaussianActor::new(od, ad, &header.hidden, &mut rng, &device);
+            let mut a = TanhGaussianActor::new(od, ad, &header.hidden, &mut rng, device);
             a.load_from(&mut store).map_err(bad)?;
             Actor::Gaussian(a)
         }
         ActorKind::Bcq { vae_hidden, phi } => {
-            let mut net = BcqActor::new(od, ad, vae_hidden, &header.hidden, &mut rng, &device);
+            let mut net = BcqActor::new(od, ad, vae_hidden, &header.hidden, &mut rng, device);
             net.load_from(&mut store).map_err(bad)?;
             Actor::Bcq { net, phi: *phi }
         }
