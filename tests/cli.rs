@@ -301,3 +301,40 @@ fn sac_lag_fine_tunes_a_saved_policy() {
     assert!(!ok && err.contains("PointGoal1") && err.contains("CarGoal1"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `terminate_above_cost` (early-terminated MDP) ends a training episode at the step its cost
+/// passes the threshold: 4,000 random-action steps on PointButton2 end more episodes than the four
+/// whole ones, none costing more than the threshold plus one step's cost, and the policy is labelled `sac-et`.
+#[test]
+fn early_termination_ends_training_episodes_when_cost_passes_the_threshold() {
+    let dir = std::env::temp_dir().join(format!("offsafe-et-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let last_row = |tag: &str, extra: &str| {
+        let cfg = dir.join(format!("{tag}.toml"));
+        let text = format!(
+            "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 4000\neval_every = 4000\neval_episodes = 1\n{extra}"
+        );
+        std::fs::write(&cfg, text).unwrap();
+        let out = dir.join(tag);
+        let args = ["online", "--algo", "sac", "--env", "PointButton2", "--steps", "4000", "--seed", "0"];
+        let (ok, _, err) = offsafe(&[&args[..], &["--config", &p(&cfg), "--out", &p(&out)]].concat());
+        assert!(ok, "{err}");
+        let curve: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("curve.json")).unwrap()).unwrap();
+        let header: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("final/policy.json")).unwrap()).unwrap();
+        (curve.as_array().unwrap().last().unwrap().clone(), header["algo"].as_str().unwrap().to_string())
+    };
+    let (whole, algo) = last_row("whole", "");
+    assert_eq!((whole["episodes"].as_u64(), algo.as_str()), (Some(4), "sac"));
+    // Random whole episodes here cost a few units each; a threshold under one cuts at the first.
+    let (cut, algo) = last_row("cut", "terminate_above_cost = 0.5\n");
+    assert_eq!(algo, "sac-et");
+    assert!(cut["episodes"].as_u64().unwrap() > 4, "{cut}");
+    let cost = cut["train_cost"].as_f64().unwrap();
+    // A cut episode costs one step's cost (≤ 1) over nothing; a whole one may cost nothing.
+    assert!(cost <= 1.0, "no ended episode should cost more than one step's cost: {cut}");
+    assert!(whole["train_cost"].as_f64().unwrap() > 1.0, "random whole episodes cost more: {whole}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -82,6 +82,11 @@ pub struct SacConfig {
     /// Env steps during which the actor and temperature stay fixed while the (fresh) critics
     /// learn the starting policy's values; 0: the actor learns from `learning_starts` on.
     pub actor_start: u64,
+    /// Early-terminated MDP (Sun et al. 2021, "Safe exploration by solving early terminated
+    /// MDP"): a training episode ends, as a terminal state (no bootstrap), once its cost passes
+    /// this; losing the reward still to come teaches the policy to keep its cost under it.
+    /// Evaluation runs whole episodes. None: off.
+    pub terminate_above_cost: Option<f64>,
 }
 
 impl Default for SacConfig {
@@ -113,6 +118,7 @@ impl Default for SacConfig {
             normalize_observations: false,
             init_policy: None,
             actor_start: 0,
+            terminate_above_cost: None,
         }
     }
 }
@@ -527,6 +533,10 @@ fn train_inner(
     env_id: &str,
     mut rec: Option<&mut Recorder>,
 ) -> Result<TrainReport> {
+    if rec.is_some() && cfg.terminate_above_cost.is_some() {
+        // A recorded episode must be what the env did; an early-terminated one is not.
+        return Err(Error::Invalid("terminate_above_cost cannot be used while recording a dataset".into()));
+    }
     let n_envs = cfg.num_envs.max(1);
     let mut envs = VecEnv::new(n_envs, make_env)?;
     let mut eval_env = make_env()?;
@@ -585,7 +595,10 @@ fn train_inner(
         };
         let results = envs.step(&actions);
         for (i, r) in results.into_iter().enumerate() {
-            let s = r?;
+            let mut s = r?;
+            if cfg.terminate_above_cost.is_some_and(|limit| ep_cost[i] + s.cost > limit) {
+                s.terminated = true;
+            }
             let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
             norm.apply(&obs[i], &mut o);
             norm.apply(&s.observation, &mut no);
@@ -719,7 +732,11 @@ fn save(
 ) -> Result<()> {
     let header = PolicyHeader {
         format: checkpoint::FORMAT.into(),
-        algo: if cfg.cost_limit.is_some() { "sac-lag".into() } else { "sac".into() },
+        algo: match (cfg.cost_limit, cfg.terminate_above_cost) {
+            (Some(_), _) => "sac-lag".into(),
+            (None, Some(_)) => "sac-et".into(),
+            (None, None) => "sac".into(),
+        },
         env: env.to_string(),
         options: Default::default(),
         observation_dim: agent.obs_dim,
