@@ -1,7 +1,8 @@
 //! Update rates of the network layer, one and two threads, beside PyTorch 2.15 CPU figures from
 //! shared/specs/peer-performance.md (one thread: Q-net 310 updates/s, CQL 5.6 updates/s).
 //!
-//! - Q-net: 62→256→256→256→1, batch 256, MSE to random targets, Adam.
+//! - Q-net: 62→256→256→256→1, batch 256, MSE to random targets, Adam; as one graph, or with
+//!   the batch in two row blocks side by side (`block_grads`, data parallelism).
 //! - SAC: a full SAC update (twin 2×256 critics, tanh-Gaussian actor, temperature, Polyak), obs 60, act 2;
 //!   with `concurrent_actor` the actor steps beside the critics.
 //! - Twin critics, SAC-sized (2×256, 256 rows) and CQL-sized (3×256 over 256 × 31 state-action
@@ -14,7 +15,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::Tensor;
 use offsafe::algorithms::replay::Batch;
 use offsafe::algorithms::sac::{Sac, SacConfig};
-use offsafe::nn::{EnsembleAdam, Mlp, QEnsemble, member_mse, tensor2, train_device};
+use offsafe::nn::{EnsembleAdam, Mlp, QEnsemble, block_grads, member_mse, tensor2, train_device};
 use rand::{Rng, SeedableRng};
 
 fn random(n: usize, rng: &mut impl Rng) -> Vec<f32> {
@@ -32,7 +33,9 @@ fn rate(mut f: impl FnMut(), min_secs: f64) -> f64 {
     n as f64 / t.elapsed().as_secs_f64()
 }
 
-fn qnet_update() -> impl FnMut() {
+/// `blocks` = 1: one forward/backward over the batch; more: `block_grads` (row blocks side by
+/// side, their gradients summed).
+fn qnet_update(blocks: usize) -> impl FnMut() {
     let dev = train_device();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut net = Mlp::new(&[62, 256, 256, 256, 1], &mut rng, &dev);
@@ -43,9 +46,18 @@ fn qnet_update() -> impl FnMut() {
     move || {
         let (x, y) = &batches[k % 16];
         k += 1;
-        let loss =
-            (net.forward(tensor2(x.clone(), 256, 62, &dev)) - tensor2(y.clone(), 256, 1, &dev)).powi_scalar(2).mean();
-        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let grads = if blocks == 1 {
+            let loss = (net.forward(tensor2(x.clone(), 256, 62, &dev)) - tensor2(y.clone(), 256, 1, &dev))
+                .powi_scalar(2)
+                .mean();
+            GradientsParams::from_grads(loss.backward(), &net)
+        } else {
+            block_grads(&net, 256, blocks, |copy: &Mlp, start, len| {
+                let xs = tensor2(x[start * 62..(start + len) * 62].to_vec(), len, 62, &dev);
+                let ys = tensor2(y[start..start + len].to_vec(), len, 1, &dev);
+                (copy.forward(xs) - ys).powi_scalar(2).sum() / 256.0
+            })
+        };
         net = opt.step(3e-4, net.clone(), grads);
     }
 }
@@ -105,8 +117,9 @@ fn main() {
         "update", "1 thread/s", "2 threads/s", "2t / 1t", "PyTorch 1 thread"
     );
     type Case = (&'static str, fn() -> Box<dyn FnMut()>, &'static str);
-    let cases: [Case; 7] = [
-        ("Q-net 62→256³→1, batch 256", || Box::new(qnet_update()), "310"),
+    let cases: [Case; 8] = [
+        ("Q-net 62→256³→1, batch 256", || Box::new(qnet_update(1)), "310"),
+        ("Q-net, 2 row blocks", || Box::new(qnet_update(2)), "310"),
         ("SAC update (obs 60, act 2)", || Box::new(sac_update(false)), "—"),
         ("SAC update, concurrent actor", || Box::new(sac_update(true)), "—"),
         ("SAC twin critic, one graph", || Box::new(twin_critic_update(256, &[256, 256], false)), "—"),
@@ -122,8 +135,13 @@ fn main() {
             "5.6 (full CQL)",
         ),
     ];
+    // `cargo bench --bench nn -- Q-net` runs the cases whose name contains "Q-net".
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--"));
     let mut one_graph_1t = 0.0;
     for (name, make, torch) in cases {
+        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+            continue;
+        }
         let mut r = Vec::new();
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
@@ -134,9 +152,9 @@ fn main() {
         }
         println!("{name:<30} {:>12.1} {:>12.1} {:>9.2}× {:>16}", r[0], r[1], r[1] / r[0], torch);
         // The gain that counts: side by side on two threads against one graph on one.
-        if name.ends_with("one graph") || name.starts_with("SAC update (") {
+        if name.ends_with("one graph") || name.starts_with("SAC update (") || name.ends_with("batch 256") {
             one_graph_1t = r[0];
-        } else if name.ends_with("side by side") {
+        } else if name.ends_with("side by side") || name.ends_with("row blocks") {
             println!("{:<30} {:>38.2}×", "  side by side 2t / one graph 1t", r[1] / one_graph_1t);
         } else if name.ends_with("concurrent actor") {
             println!("{:<30} {:>38.2}×", "  concurrent 2t / default 1t", r[1] / one_graph_1t);

@@ -201,6 +201,23 @@ fn lagrange_multiplier_rises_above_the_limit_and_falls_below() {
     }
 }
 
+/// `lambda_max` caps λ: with cost far above the limit λ climbs to the cap and stays; with
+/// gradient ascent it falls from the cap as soon as cost is under the limit (PID's integral
+/// may hold it there a while longer).
+#[test]
+fn lagrange_multiplier_stops_at_its_ceiling() {
+    for pid in [None, Some([0.05, 0.005, 0.1])] {
+        let mut l = Lagrange::new(0.0, 0.01, pid).with_max(Some(0.3));
+        let path: Vec<f64> = (0..50).map(|_| l.update(60.0, 20.0)).collect();
+        assert!(path.iter().all(|&v| v <= 0.3), "{pid:?}: {path:?}");
+        assert_eq!(path.last(), Some(&0.3), "{pid:?}: λ should reach the cap");
+        if pid.is_none() {
+            assert!(l.update(0.0, 20.0) < 0.3, "gradient ascent: λ falls from the cap at once");
+        }
+    }
+    assert_eq!(Lagrange::new(5.0, 0.01, None).with_max(Some(1.0)).lambda, 1.0, "the start is capped too");
+}
+
 #[test]
 fn normalizer_tracks_mean_and_variance() {
     let mut n = Normalizer::new(1);
@@ -402,4 +419,52 @@ fn alpha_min_floors_the_temperature() {
     let (free, floored) = (run(None), run(Some(0.2)));
     assert!(free < 0.2, "an untrained actor's entropy is above −dim(A): α should fall, got {free}");
     assert!((floored - 0.2).abs() < 1e-9, "{floored}");
+}
+
+/// `block_grads` (the batch in row blocks, each on a forked copy, gradients summed) takes the
+/// same Adam steps as one backward pass over the whole batch, with 1, 2 and 3 blocks (3 leaves
+/// blocks of unequal size), and gives bit-identical weights on one thread and on two.
+#[test]
+fn row_blocks_equal_one_backward_pass_over_the_batch() {
+    use burn::optim::AdamConfig;
+    use offsafe::nn::{Mlp, block_grads};
+    let dev = train_device();
+    let (rows, d) = (32, 5);
+    let net = Mlp::new(&[d, 16, 16, 1], &mut rng(), &dev);
+    let x: Vec<f32> = (0..rows * d).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+    let y: Vec<f32> = (0..rows).map(|i| 3.0 + (i % 5) as f32).collect();
+    let probe = tensor2(x.clone(), rows, d, &offsafe::nn::base_device());
+    let train = |blocks: usize, threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| {
+            let mut net = net.clone();
+            let mut opt = AdamConfig::new().with_epsilon(1e-8).init();
+            for _ in 0..3 {
+                let grads = if blocks == 0 {
+                    let loss = (net.forward(tensor2(x.clone(), rows, d, &dev)) - tensor2(y.clone(), rows, 1, &dev))
+                        .powi_scalar(2)
+                        .mean();
+                    GradientsParams::from_grads(loss.backward(), &net)
+                } else {
+                    block_grads(&net, rows, blocks, |copy: &Mlp, start, len| {
+                        let xs = tensor2(x[start * d..(start + len) * d].to_vec(), len, d, &dev);
+                        let ys = tensor2(y[start..start + len].to_vec(), len, 1, &dev);
+                        (copy.forward(xs) - ys).powi_scalar(2).sum() / rows as f32
+                    })
+                };
+                net = opt.step(1e-2, net, grads);
+            }
+            values(net.valid().forward(probe.clone()))
+        })
+    };
+    let reference = train(0, 1);
+    let start = values(net.valid().forward(probe.clone()));
+    assert!(reference.iter().zip(&start).any(|(a, b)| (a - b).abs() > 1e-3), "three steps should move the net");
+    for blocks in [1, 2, 3] {
+        let one = train(blocks, 1);
+        assert_eq!(one, train(blocks, 2), "{blocks} blocks: thread count changed the weights");
+        for (p, q) in one.iter().zip(&reference) {
+            assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "{blocks} blocks: {p} vs one pass {q}");
+        }
+    }
 }

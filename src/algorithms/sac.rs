@@ -66,6 +66,11 @@ pub struct SacConfig {
     /// Env steps before the multiplier starts to move (it stays at `lambda_init`): lets the
     /// reward critic learn where the goal is before the cost term can outweigh it.
     pub lambda_start: u64,
+    /// A ceiling on λ (None: none). On the navigation tasks standing still costs nothing, so a
+    /// λ that makes the expert's cost outweigh its return (PointGoal1: λ ≳ 27/60) turns the
+    /// policy into one that stops; under the ceiling, going to goals stays worth more than
+    /// stopping and the cost term only bends the path.
+    pub lambda_max: Option<f64>,
     /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
     /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
     pub pessimistic_cost: bool,
@@ -113,6 +118,7 @@ impl Default for SacConfig {
             lambda_init: 0.0,
             pid: None,
             lambda_start: 0,
+            lambda_max: None,
             pessimistic_cost: true,
             concurrent_actor: false,
             normalize_observations: false,
@@ -129,13 +135,22 @@ pub struct Lagrange {
     pub lambda: f64,
     pub lr: f64,
     pub pid: Option<[f64; 3]>,
+    /// λ never goes above this.
+    pub max: f64,
     integral: f64,
     previous_cost: Option<f64>,
 }
 
 impl Lagrange {
     pub fn new(init: f64, lr: f64, pid: Option<[f64; 3]>) -> Self {
-        Self { lambda: init.max(0.0), lr, pid, integral: 0.0, previous_cost: None }
+        Self { lambda: init.max(0.0), lr, pid, max: f64::INFINITY, integral: 0.0, previous_cost: None }
+    }
+
+    /// Caps λ at `max`.
+    pub fn with_max(mut self, max: Option<f64>) -> Self {
+        self.max = max.unwrap_or(f64::INFINITY).max(0.0);
+        self.lambda = self.lambda.min(self.max);
+        self
     }
 
     /// Updates λ from an estimate of the episode cost J_c against the limit d.
@@ -149,6 +164,7 @@ impl Lagrange {
                 self.lambda = (kp * error + ki * self.integral + kd * derivative).max(0.0);
             }
         }
+        self.lambda = self.lambda.min(self.max);
         self.previous_cost = Some(episode_cost);
         self.lambda
     }
@@ -222,7 +238,9 @@ impl Sac {
             cost_opt: EnsembleAdam::new(),
             log_alpha: cfg.initial_alpha.max(1e-8).ln(),
             alpha_opt: ScalarAdam::new(cfg.alpha_lr),
-            lagrange: cfg.cost_limit.map(|_| Lagrange::new(cfg.lambda_init, cfg.lambda_lr, cfg.pid)),
+            lagrange: cfg
+                .cost_limit
+                .map(|_| Lagrange::new(cfg.lambda_init, cfg.lambda_lr, cfg.pid).with_max(cfg.lambda_max)),
             freeze_actor: false,
             rng,
             cfg,

@@ -434,6 +434,68 @@ fn scale_grads<M: Module>(grads: &mut GradientsParams, module: &M, scale: f32) {
     module.visit(&mut Scale { grads, scale });
 }
 
+/// Gradients of one network's loss over a batch split into `blocks` row blocks, each block's
+/// forward and backward on its own rayon task. Each block runs on a fresh leaf copy of the
+/// network (`fork`: same parameter ids, a graph of its own), so the backward passes do not
+/// share a graph; `loss(copy, start, len)` must return the block's share of the batch loss
+/// (e.g. Σ over its rows / the whole batch size), so the summed gradients are the whole
+/// batch's. The blocks are summed in order, so the result does not depend on the thread count
+/// (it differs from one unsplit backward pass only by rounding). Data parallelism: on two
+/// cores a single network's update runs on both, where burn's kernels alone gain nothing at
+/// 256 rows.
+pub fn block_grads<M>(
+    net: &M,
+    rows: usize,
+    blocks: usize,
+    loss: impl Fn(&M, usize, usize) -> Tensor<1> + Sync,
+) -> GradientsParams
+where
+    M: Module + Clone + Send + Sync,
+{
+    use rayon::prelude::*;
+    let blocks = blocks.clamp(1, rows.max(1));
+    let device = net.devices().into_iter().next();
+    let bounds: Vec<(usize, usize)> = (0..blocks)
+        .map(|k| (k * rows / blocks, (k + 1) * rows / blocks - k * rows / blocks))
+        .filter(|&(_, len)| len > 0)
+        .collect();
+    let parts: Vec<GradientsParams> = bounds
+        .par_iter()
+        .map(|&(start, len)| {
+            let copy = match &device {
+                Some(d) => net.clone().fork(d),
+                None => net.clone(),
+            };
+            GradientsParams::from_grads(loss(&copy, start, len).backward(), &copy)
+        })
+        .collect();
+    let mut parts = parts.into_iter();
+    let mut total = parts.next().unwrap_or_default();
+    for part in parts {
+        add_grads(&mut total, part, net);
+    }
+    total
+}
+
+/// Adds `other`'s gradients of `module`'s parameters into `into`.
+fn add_grads<M: Module>(into: &mut GradientsParams, mut other: GradientsParams, module: &M) {
+    struct Add<'a> {
+        into: &'a mut GradientsParams,
+        other: &'a mut GradientsParams,
+    }
+    impl burn::module::ModuleVisitor for Add<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let sum = match (self.into.remove::<D>(param.id), self.other.remove::<D>(param.id)) {
+                (Some(a), Some(b)) => a + b,
+                (Some(a), None) | (None, Some(a)) => a,
+                (None, None) => return,
+            };
+            self.into.register(param.id, sum);
+        }
+    }
+    module.visit(&mut Add { into, other: &mut other });
+}
+
 /// Adam for an ensemble whose members have separate losses: one optimizer per member, and each
 /// member's forward, backward and step run as a rayon task of its own, so on two cores twin
 /// critics train side by side (burn's kernels alone gain little from a second core at these
