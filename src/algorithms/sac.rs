@@ -82,7 +82,7 @@ pub struct SacConfig {
     pub normalize_observations: bool,
     /// Start from this saved SAC/SAC-Lag policy (a checkpoint folder) instead of a random actor:
     /// its weights and observation normalizer; it acts from the first step (no uniform random
-    /// phase). DSRL-style safe experts fine-tuned from an unconstrained expert.
+    /// phase); e.g. a SAC-Lag run fine-tuning an unconstrained expert.
     pub init_policy: Option<String>,
     /// Env steps during which the actor and temperature stay fixed while the (fresh) critics
     /// learn the starting policy's values; 0: the actor learns from `learning_starts` on.
