@@ -56,8 +56,11 @@ fn main() {
         return;
     }
     let secs = std::env::var("OFFSAFE_BENCH_SECS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
-    let cases: [(&str, bool, Make); 11] = [
+    let cases: [(&str, bool, Make); 12] = [
         ("BC", false, |d| Box::new(Bc::new(d, BcConfig::default(), 0, None))),
+        ("BC, 2 row blocks", false, |d| {
+            Box::new(Bc::new(d, BcConfig { row_blocks: 2, ..BcConfig::default() }, 0, None))
+        }),
         ("TD3+BC", false, |d| Box::new(Td3Bc::new(d, Td3BcConfig::default(), 0))),
         ("CQL (CORL sizes)", false, |d| Box::new(Cql::new(d, CqlConfig::default(), 0))),
         ("CPQL (n = 5)", false, |d| Box::new(Cpql::new(d, CpqlConfig::default(), 0))),
@@ -77,7 +80,12 @@ fn main() {
         "{:<20} {:>12} {:>12} {:>9} {:>22}",
         "algorithm", "1 thread/s", "2 threads/s", "2t / 1t", "PyTorch CQL 1 thread"
     );
+    // `cargo bench --bench algorithms -- BC` runs the cases whose name contains "BC".
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--"));
     for (name, safe, make) in cases {
+        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+            continue;
+        }
         let data = if safe { &nav } else { &loco };
         let mut r = Vec::new();
         for threads in [1, 2] {

@@ -55,8 +55,9 @@ fn qnet_update(blocks: usize) -> impl FnMut() {
             block_grads(&net, 256, blocks, |copy: &Mlp, start, len| {
                 let xs = tensor2(x[start * 62..(start + len) * 62].to_vec(), len, 62, &dev);
                 let ys = tensor2(y[start..start + len].to_vec(), len, 1, &dev);
-                (copy.forward(xs) - ys).powi_scalar(2).sum() / 256.0
+                ((copy.forward(xs) - ys).powi_scalar(2).sum() / 256.0, ())
             })
+            .0
         };
         net = opt.step(3e-4, net.clone(), grads);
     }

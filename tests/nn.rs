@@ -449,8 +449,9 @@ fn row_blocks_equal_one_backward_pass_over_the_batch() {
                     block_grads(&net, rows, blocks, |copy: &Mlp, start, len| {
                         let xs = tensor2(x[start * d..(start + len) * d].to_vec(), len, d, &dev);
                         let ys = tensor2(y[start..start + len].to_vec(), len, 1, &dev);
-                        (copy.forward(xs) - ys).powi_scalar(2).sum() / rows as f32
+                        ((copy.forward(xs) - ys).powi_scalar(2).sum() / rows as f32, ())
                     })
+                    .0
                 };
                 net = opt.step(1e-2, net, grads);
             }

@@ -387,3 +387,32 @@ fn training_is_deterministic_for_a_seed() {
     };
     assert_eq!(run(), run());
 }
+
+/// BC with its minibatch in two row blocks (`row_blocks = 2`, the second core's share) follows
+/// the one-block run to rounding over 200 updates, and gives bit-identical weights on one and
+/// two threads.
+#[test]
+fn bc_in_row_blocks_follows_one_block_and_ignores_the_thread_count() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let probe = tensor2(flat.observations.clone(), flat.len(), 2, &base_device());
+    let run = |row_blocks: usize, threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| {
+            let cfg = BcConfig { hidden: vec![16, 16], batch_size: 32, row_blocks, ..Default::default() };
+            let mut bc = Bc::new(&data, cfg, 0, None);
+            let losses: Vec<f64> = (0..200).map(|_| bc.update(&data)[0].1).collect();
+            (values(bc.actor().mean_action(probe.clone())), losses)
+        })
+    };
+    let (one, one_losses) = run(1, 1);
+    let (two, two_losses) = run(2, 1);
+    assert_eq!(two, run(2, 2).0, "thread count changed the weights");
+    assert!(two_losses[199] < 0.7 * two_losses[0], "BC should fit: {} → {}", two_losses[0], two_losses[199]);
+    for (p, q) in two.iter().zip(&one) {
+        assert!((p - q).abs() <= 1e-3, "two blocks {p} vs one {q}");
+    }
+    for (p, q) in two_losses.iter().zip(&one_losses).take(5) {
+        assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "loss {p} vs {q}");
+    }
+}

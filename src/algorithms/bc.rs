@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::offline::{OfflineAlgorithm, OfflineData, descend, scalar};
 use crate::datasets::Flat;
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, Normalizer, TanhGaussianActor, train_device};
+use crate::nn::{Actor, Normalizer, TanhGaussianActor, block_grads, clip_global_norm, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -24,11 +24,22 @@ pub struct BcConfig {
     pub batch_size: usize,
     pub max_grad_norm: Option<f32>,
     pub normalize_observations: bool,
+    /// Row blocks per minibatch, each block's forward and backward on its own rayon task
+    /// (`nn::block_grads`): 2 uses a second core for this single network. Results differ from
+    /// 1 block only by rounding, and do not depend on the thread count.
+    pub row_blocks: usize,
 }
 
 impl Default for BcConfig {
     fn default() -> Self {
-        Self { hidden: vec![256, 256], lr: 3e-4, batch_size: 256, max_grad_norm: None, normalize_observations: true }
+        Self {
+            hidden: vec![256, 256],
+            lr: 3e-4,
+            batch_size: 256,
+            max_grad_norm: None,
+            normalize_observations: true,
+            row_blocks: 1,
+        }
     }
 }
 
@@ -85,11 +96,27 @@ impl OfflineAlgorithm for Bc {
         let device = train_device();
         let idx: Vec<usize> =
             (0..self.cfg.batch_size).map(|_| self.keep[self.rng.random_range(0..self.keep.len())]).collect();
-        let pred = self.actor.mean_action(data.observations_at(&idx, &device));
-        let loss = (pred - data.actions_at(&idx, &device)).powi_scalar(2).sum_dim(1).mean();
-        let value = scalar(loss.clone());
-        self.actor = descend(&mut self.opt, self.cfg.lr, self.actor.clone(), loss, self.cfg.max_grad_norm);
-        vec![("loss", value)]
+        if self.cfg.row_blocks <= 1 {
+            let pred = self.actor.mean_action(data.observations_at(&idx, &device));
+            let loss = (pred - data.actions_at(&idx, &device)).powi_scalar(2).sum_dim(1).mean();
+            let value = scalar(loss.clone());
+            self.actor = descend(&mut self.opt, self.cfg.lr, self.actor.clone(), loss, self.cfg.max_grad_norm);
+            return vec![("loss", value)];
+        }
+        // Each block's share: Σ over its rows / the batch size, so the blocks sum to the mean.
+        let n = idx.len() as f32;
+        let (mut grads, parts) = block_grads(&self.actor, idx.len(), self.cfg.row_blocks, |actor, start, len| {
+            let rows = &idx[start..start + len];
+            let pred = actor.mean_action(data.observations_at(rows, &device));
+            let loss = (pred - data.actions_at(rows, &device)).powi_scalar(2).sum_dim(1).sum() / n;
+            let value = scalar(loss.clone());
+            (loss, value)
+        });
+        if let Some(c) = self.cfg.max_grad_norm {
+            clip_global_norm(&mut grads, &self.actor, c);
+        }
+        self.actor = self.opt.step(self.cfg.lr, self.actor.clone(), grads);
+        vec![("loss", parts.iter().sum())]
     }
 
     fn actor(&self) -> Actor {

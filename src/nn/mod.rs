@@ -439,18 +439,19 @@ fn scale_grads<M: Module>(grads: &mut GradientsParams, module: &M, scale: f32) {
 /// network (`fork`: same parameter ids, a graph of its own), so the backward passes do not
 /// share a graph; `loss(copy, start, len)` must return the block's share of the batch loss
 /// (e.g. Σ over its rows / the whole batch size), so the summed gradients are the whole
-/// batch's. The blocks are summed in order, so the result does not depend on the thread count
+/// batch's, and whatever the caller wants back from the block (host values, for logging). The blocks are summed in order, so the result does not depend on the thread count
 /// (it differs from one unsplit backward pass only by rounding). Data parallelism: on two
 /// cores a single network's update runs on both, where burn's kernels alone gain nothing at
 /// 256 rows.
-pub fn block_grads<M>(
+pub fn block_grads<M, T>(
     net: &M,
     rows: usize,
     blocks: usize,
-    loss: impl Fn(&M, usize, usize) -> Tensor<1> + Sync,
-) -> GradientsParams
+    loss: impl Fn(&M, usize, usize) -> (Tensor<1>, T) + Sync,
+) -> (GradientsParams, Vec<T>)
 where
     M: Module + Clone + Send + Sync,
+    T: Send,
 {
     use rayon::prelude::*;
     let blocks = blocks.clamp(1, rows.max(1));
@@ -459,22 +460,23 @@ where
         .map(|k| (k * rows / blocks, (k + 1) * rows / blocks - k * rows / blocks))
         .filter(|&(_, len)| len > 0)
         .collect();
-    let parts: Vec<GradientsParams> = bounds
+    let (parts, extras): (Vec<GradientsParams>, Vec<T>) = bounds
         .par_iter()
         .map(|&(start, len)| {
             let copy = match &device {
                 Some(d) => net.clone().fork(d),
                 None => net.clone(),
             };
-            GradientsParams::from_grads(loss(&copy, start, len).backward(), &copy)
+            let (l, extra) = loss(&copy, start, len);
+            (GradientsParams::from_grads(l.backward(), &copy), extra)
         })
-        .collect();
+        .unzip();
     let mut parts = parts.into_iter();
     let mut total = parts.next().unwrap_or_default();
     for part in parts {
         add_grads(&mut total, part, net);
     }
-    total
+    (total, extras)
 }
 
 /// Adds `other`'s gradients of `module`'s parameters into `into`.
