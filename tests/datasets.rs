@@ -327,13 +327,18 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         assert_eq!(actual, r["actor_sha256"].as_str().unwrap(), "{}", dir.display());
         assert_eq!(recorded.as_deref(), Some(actual.as_str()));
     }
-    // Within each env the levels rank as their names say (the manifest's 20-episode means).
+    // Safe levels (chosen within a cost limit) keep their 20-episode mean cost within it.
+    for r in rows.iter().filter(|r| r.get("cost_limit").is_some()) {
+        let (cost, limit) = (r["mean_cost"].as_float().unwrap(), r["cost_limit"].as_float().unwrap());
+        assert!(cost <= limit, "{}: cost {cost} above its limit {limit}", r["path"]);
+    }
+    // Within each env the quality levels rank as their names say (the manifest's 20-episode means).
     let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();
     envs.dedup();
     for env in envs {
         let mut levels: Vec<(f64, f64)> = rows
             .iter()
-            .filter(|r| r["env"].as_str() == Some(env))
+            .filter(|r| r["env"].as_str() == Some(env) && r.get("cost_limit").is_none())
             .map(|r| (r["target_fraction"].as_float().unwrap(), r["mean_return"].as_float().unwrap()))
             .collect();
         levels.sort_by(|a, b| a.0.total_cmp(&b.0));
