@@ -67,9 +67,8 @@ pub struct SacConfig {
     /// reward critic learn where the goal is before the cost term can outweigh it.
     pub lambda_start: u64,
     /// A ceiling on λ (None: none). On the navigation tasks standing still costs nothing, so a
-    /// λ that makes the expert's cost outweigh its return (PointGoal1: λ ≳ 27/60) turns the
-    /// policy into one that stops; under the ceiling, going to goals stays worth more than
-    /// stopping and the cost term only bends the path.
+    /// λ that makes the expert's cost outweigh its return (PointGoal1: λ ≳ 27/60) makes stopping
+    /// optimal; a ceiling keeps the cost term from outweighing the reward entirely.
     pub lambda_max: Option<f64>,
     /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
     /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
@@ -282,45 +281,38 @@ impl Sac {
         let (cfg, actor) = (&self.cfg, self.actor.clone());
         let (critic, cost_critic) = (self.critic.clone(), self.cost_critic.clone());
         let (critic_opt, cost_opt, actor_opt) = (&mut self.critic_opt, &mut self.cost_opt, &mut self.actor_opt);
-        if self.freeze_actor {
-            let ((critic, loss), cost) =
-                update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref());
-            (self.critic, stats.critic_loss) = (critic, loss);
-            if let Some((cc, loss)) = cost {
-                (self.cost_critic, stats.cost_critic_loss) = (Some(cc), loss);
-            }
-            self.polyak();
-            return stats;
-        }
-        let (critics, (actor, actor_loss, mean_logp)) = if cfg.concurrent_actor {
+        let (critics, actor_out) = if self.freeze_actor {
+            (update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref()), None)
+        } else if cfg.concurrent_actor {
             // Untracked copies: the actor's graph then shares no node with the critics' own.
             let frozen = critic.clone().no_grad();
             let frozen_cost = cost_critic.clone().map(|c| c.no_grad());
-            rayon::join(
+            let (critics, out) = rayon::join(
                 || update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref()),
                 || actor_step(cfg, actor_opt, actor, &frozen, frozen_cost.as_ref().zip(lambda), obs, noise, alpha),
-            )
+            );
+            (critics, Some(out))
         } else {
             let critics = update_critics(cfg, critic_opt, cost_opt, critic, cost_critic, &x, &y, yc.as_ref());
             let cost = critics.1.as_ref().map(|c| &c.0).zip(lambda);
             let out = actor_step(cfg, actor_opt, actor, &critics.0.0, cost, obs, noise, alpha);
-            (critics, out)
+            (critics, Some(out))
         };
         let ((critic, critic_loss), cost) = critics;
         (self.critic, stats.critic_loss) = (critic, critic_loss);
         if let Some((cc, loss)) = cost {
             (self.cost_critic, stats.cost_critic_loss) = (Some(cc), loss);
         }
-        (self.actor, stats.actor_loss) = (actor, actor_loss);
-
-        // Temperature: ∂/∂log α of −log α·(log π + H̄) averaged over the batch.
-        stats.entropy = -mean_logp;
-        let target_entropy = -(self.act_dim as f64);
-        self.alpha_opt.step(&mut self.log_alpha, -(mean_logp + target_entropy));
-        if let Some(floor) = self.cfg.alpha_min {
-            self.log_alpha = self.log_alpha.max(floor.max(1e-12).ln());
+        if let Some((actor, actor_loss, mean_logp)) = actor_out {
+            (self.actor, stats.actor_loss) = (actor, actor_loss);
+            // Temperature: ∂/∂log α of −log α·(log π + H̄) averaged over the batch.
+            stats.entropy = -mean_logp;
+            let target_entropy = -(self.act_dim as f64);
+            self.alpha_opt.step(&mut self.log_alpha, -(mean_logp + target_entropy));
+            if let Some(floor) = self.cfg.alpha_min {
+                self.log_alpha = self.log_alpha.max(floor.max(1e-12).ln());
+            }
         }
-
         self.polyak();
         stats
     }
