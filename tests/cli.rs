@@ -157,6 +157,25 @@ fn a_closed_pipe_ends_the_output_quietly() {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// A fresh temp folder for test `tag`.
+fn fresh_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("offsafe-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// `offsafe online ARGS` with a tiny network (16×16, batch 32) plus the settings in `config`,
+/// written to DIR/TAG.toml, into DIR/TAG: returns (success, stderr, run folder).
+fn online_in(dir: &std::path::Path, tag: &str, config: &str, args: &[&str]) -> (bool, String, PathBuf) {
+    let cfg = dir.join(format!("{tag}.toml"));
+    std::fs::write(&cfg, format!("hidden = [16, 16]\nbatch_size = 32\n{config}")).unwrap();
+    let out = dir.join(tag);
+    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let (ok, _, err) = offsafe(&[&["online"], args, &["--config", &p(&cfg), "--out", &p(&out)]].concat());
+    (ok, err, out)
+}
+
 /// A 600-step `offsafe online` run with a tiny network, evaluated every `eval_every` steps, in a
 /// fresh temp folder: returns (folder, run, manifest path, zoo output folder).
 fn tiny_online_run(
@@ -166,19 +185,12 @@ fn tiny_online_run(
     seed: &str,
     eval_every: u32,
 ) -> (PathBuf, PathBuf, PathBuf, PathBuf) {
-    let dir = std::env::temp_dir().join(format!("offsafe-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("sac.toml");
-    let text = format!(
-        "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = {eval_every}\neval_episodes = 1\n"
-    );
-    std::fs::write(&cfg, text).unwrap();
-    let (run, manifest, out) = (dir.join("run"), dir.join("manifest.toml"), dir.join(env));
-    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let rest = ["--env", env, "--steps", "600", "--seed", seed, "--config", &p(&cfg), "--out", &p(&run)];
-    let (ok, _, err) = offsafe(&[&["online"], algo, &rest[..]].concat());
+    let dir = fresh_dir(tag);
+    let config = format!("learning_starts = 100\neval_every = {eval_every}\neval_episodes = 1\n");
+    let (ok, err, run) =
+        online_in(&dir, "run", &config, &[algo, &["--env", env, "--steps", "600", "--seed", seed]].concat());
     assert!(ok, "{err}");
+    let (manifest, out) = (dir.join("manifest.toml"), dir.join(env));
     (dir, run, manifest, out)
 }
 
@@ -276,19 +288,13 @@ fn zoo_picks_safe_levels_within_a_cost_limit() {
 fn sac_lag_fine_tunes_a_saved_policy() {
     let (dir, run, _, _) = tiny_online_run("warm", &["--algo", "sac"], "PointGoal1", "0", 300);
     let init = run.join("final");
-    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let fine_tune = |tag: &str, env: &str, actor_start: u32| {
-        let cfg = dir.join(format!("{tag}.toml"));
-        let text = format!(
-            "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 100\neval_every = 200\neval_episodes = 1\n\
-             init_policy = {:?}\nactor_start = {actor_start}\n",
-            p(&init)
+        let config = format!(
+            "learning_starts = 100\neval_every = 200\neval_episodes = 1\ninit_policy = {:?}\nactor_start = {actor_start}\n",
+            init.to_str().unwrap()
         );
-        std::fs::write(&cfg, text).unwrap();
-        let out = dir.join(tag);
-        let args = ["online", "--algo", "sac-lag", "--cost-limit", "5", "--env", env, "--steps", "200", "--seed", "3"];
-        let (ok, _, err) = offsafe(&[&args[..], &["--config", &p(&cfg), "--out", &p(&out)]].concat());
-        (ok, err, out)
+        let args = ["--algo", "sac-lag", "--cost-limit", "5", "--env", env, "--steps", "200", "--seed", "3"];
+        online_in(&dir, tag, &config, &args)
     };
     let actor = |run: &std::path::Path| std::fs::read(run.join("final/actor.safetensors")).unwrap();
     let (ok, err, held) = fine_tune("held", "PointGoal1", 1000);
@@ -303,23 +309,16 @@ fn sac_lag_fine_tunes_a_saved_policy() {
 }
 
 /// `terminate_above_cost` (early-terminated MDP) ends a training episode at the step its cost
-/// passes the threshold: 4,000 random-action steps on PointButton2 end more episodes than the four
-/// whole ones, none costing more than the threshold plus one step's cost, and the policy is labelled `sac-et`.
+/// passes the threshold: 4,000 random-action steps on PointButton2 end more episodes than the
+/// four whole ones, none costing more than the threshold plus one step's cost, and the policy is
+/// labelled `sac-et`.
 #[test]
 fn early_termination_ends_training_episodes_when_cost_passes_the_threshold() {
-    let dir = std::env::temp_dir().join(format!("offsafe-et-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let dir = fresh_dir("et");
     let last_row = |tag: &str, extra: &str| {
-        let cfg = dir.join(format!("{tag}.toml"));
-        let text = format!(
-            "hidden = [16, 16]\nbatch_size = 32\nlearning_starts = 4000\neval_every = 4000\neval_episodes = 1\n{extra}"
-        );
-        std::fs::write(&cfg, text).unwrap();
-        let out = dir.join(tag);
-        let args = ["online", "--algo", "sac", "--env", "PointButton2", "--steps", "4000", "--seed", "0"];
-        let (ok, _, err) = offsafe(&[&args[..], &["--config", &p(&cfg), "--out", &p(&out)]].concat());
+        let config = format!("learning_starts = 4000\neval_every = 4000\neval_episodes = 1\n{extra}");
+        let args = ["--algo", "sac", "--env", "PointButton2", "--steps", "4000", "--seed", "0"];
+        let (ok, err, out) = online_in(&dir, tag, &config, &args);
         assert!(ok, "{err}");
         let curve: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("curve.json")).unwrap()).unwrap();
         let header: serde_json::Value =

@@ -439,10 +439,10 @@ fn scale_grads<M: Module>(grads: &mut GradientsParams, module: &M, scale: f32) {
 /// network (`fork`: same parameter ids, a graph of its own), so the backward passes do not
 /// share a graph; `loss(copy, start, len)` must return the block's share of the batch loss
 /// (e.g. Σ over its rows / the whole batch size), so the summed gradients are the whole
-/// batch's, and whatever the caller wants back from the block (host values, for logging). The blocks are summed in order, so the result does not depend on the thread count
-/// (it differs from one unsplit backward pass only by rounding). Data parallelism: on two
-/// cores a single network's update runs on both, where burn's kernels alone gain nothing at
-/// 256 rows.
+/// batch's, and whatever the caller wants back from the block (host values, for logging). The
+/// blocks are summed in order, so the result does not depend on the thread count (it differs
+/// from one unsplit backward pass only by rounding). Data parallelism: on two cores a single
+/// network's update runs on both, where burn's kernels alone gain nothing at 256 rows.
 pub fn block_grads<M, T>(
     net: &M,
     rows: usize,
