@@ -200,3 +200,74 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
         assert!(!o.status.success() && err.contains(said), "{flag}: {err}");
     }
 }
+
+#[test]
+fn bench_trains_a_safe_algorithm_unconstrained_once_and_scores_it_at_every_limit() {
+    let dir = std::env::temp_dir().join(format!("offsafe-bench-unconstrained-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("tiny.toml"),
+        "name = \"tiny\"\nenv = \"PointGoal1\"\ntrajectories = 8\nseed = 3\n[behavior]\npolicies = [{ policy = \"scripted:0\", weight = 0.5 }, { policy = \"scripted:2\", weight = 0.5 }]\nepsilon = 0.1\n[safety]\ncost_limit = 20.0\ntarget_phi = 0.5\n",
+    )
+    .unwrap();
+    std::fs::write(dir.join("bcq.toml"), "hidden = [32, 32]\nvae_hidden = [32, 32]\nbatch_size = 64\nnum_q = 1\nsample_action_num = 2\ncost_scale = 100.0\n")
+        .unwrap();
+    let suite = |algorithms: &str| {
+        format!(
+            "name = \"pairs\"\nrecipes = [\"tiny.toml\"]\nalgorithms = [{algorithms}]\nseeds = [0]\nsteps = 100\neval_every = 50\neval_episodes = 2\ncost_limits = [0.0, 40.0]\n[configs]\nbcq-lag = \"bcq.toml\"\n"
+        )
+    };
+    std::fs::write(dir.join("suite.toml"), suite("\"bcq-lag\", \"bcq-lag@unconstrained\"")).unwrap();
+    let out = dir.join("out");
+    let bench = |file: &str| {
+        Command::new(env!("CARGO_BIN_EXE_offsafe"))
+            .args(["bench", "--jobs", "2", "--suite"])
+            .arg(dir.join(file))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let o = bench("suite.toml");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(err.matches("training").count(), 3, "BCQ-Lag per κ, its unconstrained variant once: {err}");
+    // The variant takes BCQ-Lag's config, and its multiplier stays at the floor (all but the PID's
+    // derivative term, K_D·max(0, Δe) ≈ 1e-5, which OSRL keeps even below the limit); under κ = 0
+    // (costs scaled up so Q_c passes 0 within 100 updates) it rises.
+    let lambdas = |run: &str| -> Vec<f64> {
+        let curve = std::fs::read_to_string(out.join("runs").join(run).join("curve.csv")).unwrap();
+        let mut lines = curve.lines();
+        let col = lines.next().unwrap().split(',').position(|h| h == "lambda").unwrap();
+        lines.map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect()
+    };
+    let free = lambdas("bcq-lag@unconstrained-tiny-s0");
+    let tight = lambdas("bcq-lag-tiny-k0-s0");
+    assert!(free.len() == 2 && free.iter().all(|&l| l < 1e-3), "{free:?}");
+    assert!(tight.iter().any(|&l| l > 0.1), "{tight:?}");
+    let config = std::fs::read_to_string(out.join("runs/bcq-lag@unconstrained-tiny-s0/config.toml")).unwrap();
+    assert!(config.contains("hidden = [32, 32]"), "{config}");
+    // One evaluation of the variant, scored against each κ (κ = 0: (C + 1) / 1).
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<Vec<String>> = csv
+        .lines()
+        .filter(|l| l.contains("\"bcq-lag@unconstrained (1 seed)\""))
+        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert_eq!(rows[0][4], rows[1][4], "one evaluation");
+    let cost: f64 = rows[0][4].split(' ').next().unwrap().parse().unwrap();
+    assert_eq!(rows[0][6], format!("{:.2}", cost + 1.0));
+    assert_eq!(rows[1][6], format!("{:.2}", cost / 40.0));
+    for (entry, said) in [
+        ("\"bc@unconstrained\"", "bc has no constraint to switch off"),
+        ("\"voce@greedy\"", "unknown variant `@greedy`; the one variant is `@unconstrained`"),
+    ] {
+        std::fs::write(dir.join("bad.toml"), suite(entry)).unwrap();
+        let o = bench("bad.toml");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(said), "{entry}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -116,10 +116,49 @@ fn kappa_label(kappa: Option<f64>) -> String {
     kappa.map_or("—".into(), |k| k.to_string())
 }
 
+/// The cost limit an `@unconstrained` variant trains under: no episode of the suite's envs can
+/// cost this much (at most one per step), so the multipliers stay at their floor.
+pub const UNCONSTRAINED_KAPPA: f64 = 1e6;
+
+/// A suite's algorithm entry: `NAME`, or `NAME@unconstrained` for a safe algorithm trained with
+/// its constraint switched off (under κ = `UNCONSTRAINED_KAPPA`) — its own unconstrained
+/// counterpart (BCQ-Lag → BCQ, C-CRR → CRR, …), same networks and hyperparameters.
+#[derive(Clone, Copy)]
+struct SuiteAlgo {
+    algo: OfflineAlgo,
+    unconstrained: bool,
+}
+
+impl SuiteAlgo {
+    fn parse(entry: &str) -> Result<Self> {
+        let (name, unconstrained) = match entry.split_once('@') {
+            None => (entry, false),
+            Some((name, "unconstrained")) => (name, true),
+            Some((_, v)) => {
+                return Err(Error::Invalid(format!(
+                    "`{entry}`: unknown variant `@{v}`; the one variant is `@unconstrained`"
+                )));
+            }
+        };
+        let algo = OfflineAlgo::parse(name)?;
+        if unconstrained && !algo.is_safe() {
+            return Err(Error::Invalid(format!(
+                "`{entry}`: {name} has no constraint to switch off; `@unconstrained` takes a safe algorithm (bc-safe, bcq-lag, cpq, coptidice, c-crr, voce)"
+            )));
+        }
+        Ok(Self { algo, unconstrained })
+    }
+
+    /// Trains once per κ (a safe algorithm with its constraint on).
+    fn per_kappa(self) -> bool {
+        self.algo.is_safe() && !self.unconstrained
+    }
+}
+
 /// The limits an algorithm trains at: each κ for a safe algorithm; for an unconstrained one, which
 /// does not see κ, one run (at the dataset's own κ, for its evaluation log) scored against every κ.
-fn training_limits(algo: OfflineAlgo, own: Option<f64>, kappas: &[Option<f64>]) -> Vec<Option<f64>> {
-    if algo.is_safe() { kappas.to_vec() } else { vec![own.or(kappas[0])] }
+fn training_limits(algo: SuiteAlgo, own: Option<f64>, kappas: &[Option<f64>]) -> Vec<Option<f64>> {
+    if algo.per_kappa() { kappas.to_vec() } else { vec![own.or(kappas[0])] }
 }
 
 /// Trains `jobs` on `workers` threads; every job runs even when another fails, and the first
@@ -222,11 +261,11 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     if let Some(k) = suite.cost_limits.iter().find(|k| !(k.is_finite() && **k >= 0.0)) {
         return Err(Error::Invalid(format!("cost limit {k}: expected a finite κ ≥ 0")));
     }
-    let algos: Vec<(String, OfflineAlgo)> = suite
+    let algos: Vec<(String, SuiteAlgo)> = suite
         .algorithms
         .iter()
         .map(|x| {
-            OfflineAlgo::parse(x)
+            SuiteAlgo::parse(x)
                 .map(|e| (x.clone(), e))
                 .map_err(|e| Error::Invalid(format!("suite {}: {e}", suite.name)))
         })
@@ -268,19 +307,22 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                     if out.join("final").join("policy.json").exists() {
                         continue;
                     }
+                    // A variant takes its own entry in [configs], else its algorithm's.
                     let config = suite
                         .configs
                         .get(algo)
+                        .or_else(|| suite.configs.get(algo_enum.algo.name().as_str()))
                         .map(|c| base.as_deref().map_or_else(|| PathBuf::from(c), |b| b.join(c)));
+                    let train_kappa = if algo_enum.unconstrained { Some(UNCONSTRAINED_KAPPA) } else { kappa };
                     jobs.push(Job {
                         algo: algo.clone(),
                         recipe: recipe.name.clone(),
                         kappa,
                         seed,
                         args: TrainArgs {
-                            algo: *algo_enum,
+                            algo: algo_enum.algo,
                             dataset: path.clone(),
-                            run: super::RunArgs { cost_limit: kappa, steps: suite.steps, seed, out, config },
+                            run: super::RunArgs { cost_limit: train_kappa, steps: suite.steps, seed, out, config },
                             eval_every: suite.eval_every,
                             eval_episodes: suite.eval_episodes.min(5),
                         },
@@ -351,7 +393,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             rows.push(row("dataset (behaviour)".into(), &behaviour_ret, &behaviour_cost, None));
             rows.push(row("random".into(), &rand_ret, &rand_cost, None));
             for (algo, algo_enum) in &algos {
-                let trained = if algo_enum.is_safe() { kappa } else { training_limits(*algo_enum, *own, kappas)[0] };
+                let trained = if algo_enum.per_kappa() { kappa } else { training_limits(*algo_enum, *own, kappas)[0] };
                 let (rets, costs, spread) = &evals[&(algo.clone(), trained.map(f64::to_bits))];
                 let label = match suite.seeds.len() {
                     1 => format!("{algo} (1 seed)"),
