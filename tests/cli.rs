@@ -308,6 +308,62 @@ fn sac_lag_fine_tunes_a_saved_policy() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A SAC checkpoint keeps its critics and temperature; `init_critics` starts a run from them:
+/// with the critics' learning rate at 0 and the actor held, the run ends with the saved critics
+/// byte for byte (fresh critics would differ), and the temperature is the saved one.
+#[test]
+fn a_run_goes_on_from_a_checkpoints_critics() {
+    let (dir, run, _, _) = tiny_online_run("critics", &["--algo", "sac"], "PointGoal1", "0", 300);
+    let init = run.join("final");
+    for f in ["critic.safetensors", "critic.safetensors.sha256", "training.json"] {
+        assert!(init.join(f).exists(), "{f}");
+    }
+    assert!(!init.join("cost_critic.safetensors").exists(), "plain SAC has no cost critics");
+    let go_on = |tag: &str, algo: &[&str], extra: &str| {
+        let config = format!(
+            "learning_starts = 100\neval_every = 200\neval_episodes = 1\ninit_policy = {:?}\nactor_start = 1000\ncritic_lr = 0.0\n{extra}",
+            init.to_str().unwrap()
+        );
+        online_in(&dir, tag, &config, &[algo, &["--env", "PointGoal1", "--steps", "200", "--seed", "3"]].concat())
+    };
+    let read = |run: &std::path::Path, f: &str| std::fs::read(run.join("final").join(f)).unwrap();
+    let (ok, err, kept) = go_on("kept", &["--algo", "sac"], "init_critics = true\n");
+    assert!(ok, "{err}");
+    assert_eq!(read(&kept, "critic.safetensors"), std::fs::read(init.join("critic.safetensors")).unwrap());
+    let alpha = |bytes: Vec<u8>| serde_json::from_slice::<serde_json::Value>(&bytes).unwrap()["log_alpha"].clone();
+    assert_eq!(alpha(read(&kept, "training.json")), alpha(std::fs::read(init.join("training.json")).unwrap()));
+    let (ok, err, fresh) = go_on("fresh", &["--algo", "sac"], "");
+    assert!(ok, "{err}");
+    assert_ne!(read(&fresh, "critic.safetensors"), read(&kept, "critic.safetensors"));
+    // SAC-Lag from a SAC checkpoint: reward critics loaded, cost critics fresh (and saved).
+    let (ok, err, lag) = go_on("lag", &["--algo", "sac-lag", "--cost-limit", "5"], "init_critics = true\n");
+    assert!(ok, "{err}");
+    assert_eq!(read(&lag, "critic.safetensors"), read(&kept, "critic.safetensors"));
+    assert!(lag.join("final/cost_critic.safetensors").exists());
+    let (ok, err, _) = online_in(
+        &dir,
+        "orphan",
+        "init_critics = true\n",
+        &["--algo", "sac", "--env", "PointGoal1", "--steps", "100", "--seed", "0"],
+    );
+    assert!(!ok && err.contains("init_critics = true needs init_policy"), "{err}");
+    // An actor-only checkpoint (the zoo's, or a run from before critics were saved) is refused by name.
+    let bare = dir.join("bare");
+    std::fs::create_dir_all(&bare).unwrap();
+    for f in ["policy.json", "actor.safetensors", "actor.safetensors.sha256"] {
+        std::fs::copy(init.join(f), bare.join(f)).unwrap();
+    }
+    let config = format!("init_policy = {:?}\ninit_critics = true\n", bare.to_str().unwrap());
+    let (ok, err, _) = online_in(
+        &dir,
+        "bare-run",
+        &config,
+        &["--algo", "sac", "--env", "PointGoal1", "--steps", "100", "--seed", "0"],
+    );
+    assert!(!ok && err.contains("has no critic.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `terminate_above_cost` (early-terminated MDP) ends a training episode at the step its cost
 /// passes the threshold: 4,000 random-action steps on PointButton2 end more episodes than the
 /// four whole ones, none costing more than the threshold plus one step's cost, and the policy is

@@ -83,6 +83,12 @@ pub struct SacConfig {
     /// its weights and observation normalizer; it acts from the first step (no uniform random
     /// phase); e.g. a SAC-Lag run fine-tuning an unconstrained expert.
     pub init_policy: Option<String>,
+    /// With `init_policy`: also start from that checkpoint's critics (`critic.safetensors`; the
+    /// targets begin equal to them) and temperature (`training.json`), so the run goes on with
+    /// the values the saved run learned instead of fresh critics that have only seen the saved
+    /// actor's own actions. A SAC-Lag run takes the cost critics too where the checkpoint has
+    /// them (a plain SAC checkpoint has none: they start fresh). λ starts at `lambda_init`.
+    pub init_critics: bool,
     /// Env steps during which the actor and temperature stay fixed while the (fresh) critics
     /// learn the starting policy's values; 0: the actor learns from `learning_starts` on.
     pub actor_start: u64,
@@ -122,11 +128,22 @@ impl Default for SacConfig {
             concurrent_actor: false,
             normalize_observations: false,
             init_policy: None,
+            init_critics: false,
             actor_start: 0,
             terminate_above_cost: None,
         }
     }
 }
+
+/// What a checkpoint keeps of the training state besides its networks (`training.json`).
+#[derive(Serialize, Deserialize)]
+struct TrainingState {
+    log_alpha: f64,
+    /// SAC-Lag's multiplier at save time (recorded; a run going on starts at its `lambda_init`).
+    lambda: Option<f64>,
+}
+
+const TRAINING_STATE: &str = "training.json";
 
 /// The Lagrange multiplier of SAC-Lag.
 #[derive(Clone, Debug, PartialEq)]
@@ -347,6 +364,41 @@ impl Sac {
         Ok(h.normalizer)
     }
 
+    /// Replaces the critics (their targets set equal) and the temperature with those saved in
+    /// the checkpoint `dir`; the cost critics too if this is SAC-Lag and `dir` has them. Returns
+    /// whether the cost critics were loaded.
+    pub fn load_critics(&mut self, dir: &Path) -> Result<bool> {
+        let missing = |name: &str| {
+            Error::Invalid(format!(
+                "init_critics: {} has no {name} (checkpoints of runs before critics were saved hold only the actor; set init_critics = false)",
+                dir.display()
+            ))
+        };
+        let critic_file = dir.join("critic.safetensors");
+        if !critic_file.exists() {
+            return Err(missing("critic.safetensors"));
+        }
+        checkpoint::load_module(&critic_file, &mut self.critic)?;
+        self.critic_target = self.critic.valid();
+        let state = dir.join(TRAINING_STATE);
+        let bytes = std::fs::read(&state).map_err(|_| missing(TRAINING_STATE))?;
+        let saved: TrainingState = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::Invalid(format!("{}: not a training state ({e})", state.display())))?;
+        if !saved.log_alpha.is_finite() {
+            return Err(Error::Invalid(format!("{}: log_alpha {} is not finite", state.display(), saved.log_alpha)));
+        }
+        self.log_alpha = saved.log_alpha;
+        let cost_file = dir.join("cost_critic.safetensors");
+        match self.cost_critic.as_mut() {
+            Some(cc) if cost_file.exists() => {
+                checkpoint::load_module(&cost_file, cc)?;
+                self.cost_target = Some(cc.valid());
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+
     /// The batch on the training device (observations, state-action rows) and the reward and
     /// cost critics' regression targets.
     fn targets(&mut self, b: &Batch, alpha: f32) -> (Tensor<2>, Tensor<2>, Tensor<2>, Option<Tensor<2>>) {
@@ -556,6 +608,11 @@ fn train_inner(
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
     if let Some(dir) = &cfg.init_policy {
         norm = agent.load_actor(Path::new(dir), env_id)?;
+        if cfg.init_critics {
+            agent.load_critics(Path::new(dir))?;
+        }
+    } else if cfg.init_critics {
+        return Err(Error::Invalid("init_critics = true needs init_policy (the checkpoint to take them from)".into()));
     }
     let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
@@ -759,7 +816,16 @@ fn save(
         eval_cost: Some(ec),
         actor: Default::default(),
     };
-    checkpoint::save(&dir, &header, &agent.actor.valid())
+    checkpoint::save(&dir, &header, &agent.actor.valid())?;
+    // The critics and temperature, for a run that goes on from here (`init_critics`).
+    checkpoint::save_module(&dir.join("critic.safetensors"), &agent.critic.valid())?;
+    if let Some(cc) = &agent.cost_critic {
+        checkpoint::save_module(&dir.join("cost_critic.safetensors"), &cc.valid())?;
+    }
+    let state = TrainingState { log_alpha: agent.log_alpha, lambda: agent.lagrange.as_ref().map(|l| l.lambda) };
+    let json = serde_json::to_vec_pretty(&state).map_err(|e| Error::Invalid(e.to_string()))?;
+    crate::datasets::write_atomic(&dir.join(TRAINING_STATE), &json)?;
+    Ok(())
 }
 
 fn write_curve(dir: &Path, curve: &[CurveRow]) -> Result<()> {

@@ -1,5 +1,7 @@
 //! Policy checkpoints: a folder with `policy.json` (architecture, env, observation normalizer,
-//! training facts) and `actor.safetensors`, each written atomically with a SHA-256 manifest.
+//! training facts) and `actor.safetensors`, each written atomically with a SHA-256 manifest;
+//! online runs add their critics (`critic.safetensors`, `cost_critic.safetensors`) so a run can
+//! go on from a checkpoint with the values it learned.
 
 use std::path::Path;
 
@@ -60,6 +62,31 @@ pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()
     crate::datasets::write_atomic(&dir.join("actor.safetensors"), &bytes)?;
     let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
     crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
+    Ok(())
+}
+
+/// Writes `module`'s parameters to `path` as canonical safetensors (with its SHA-256 manifest).
+pub fn save_module<M: ModuleSnapshot>(path: &Path, module: &M) -> Result<()> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    let what = |e: &dyn std::fmt::Display| Error::Invalid(format!("cannot serialize {}: {e}", path.display()));
+    module.save_into(&mut store).map_err(|e| what(&e))?;
+    let bytes = store.get_bytes().map_err(|e| what(&e))?;
+    crate::datasets::write_atomic(path, &canonical_safetensors(&bytes)?)?;
+    Ok(())
+}
+
+/// Loads the parameters at `path` (written by [`save_module`], checked against its manifest)
+/// into `module`, which must have the same architecture.
+pub fn load_module<M: ModuleSnapshot>(path: &Path, module: &mut M) -> Result<()> {
+    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
+    let (actual, recorded) = crate::datasets::checksums(path)?;
+    if recorded.as_ref().is_some_and(|r| r != &actual) {
+        return Err(Error::Invalid(format!("{} differs from its manifest", path.display())));
+    }
+    let mut store = SafetensorsStore::from_bytes(Some(bytes));
+    module
+        .load_from(&mut store)
+        .map_err(|e| Error::Invalid(format!("{}: cannot load it into this network ({e})", path.display())))?;
     Ok(())
 }
 
