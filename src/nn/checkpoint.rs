@@ -78,16 +78,21 @@ pub fn save_module<M: ModuleSnapshot>(path: &Path, module: &M) -> Result<()> {
 /// Loads the parameters at `path` (written by [`save_module`], checked against its manifest)
 /// into `module`, which must have the same architecture.
 pub fn load_module<M: ModuleSnapshot>(path: &Path, module: &mut M) -> Result<()> {
+    let mut store = SafetensorsStore::from_bytes(Some(read_verified(path)?));
+    module
+        .load_from(&mut store)
+        .map_err(|e| Error::Invalid(format!("{}: cannot load it into this network ({e})", path.display())))?;
+    Ok(())
+}
+
+/// The bytes of `path`, refused if they differ from the SHA-256 its manifest records.
+fn read_verified(path: &Path) -> Result<Vec<u8>> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
     let (actual, recorded) = crate::datasets::checksums(path)?;
     if recorded.as_ref().is_some_and(|r| r != &actual) {
         return Err(Error::Invalid(format!("{} differs from its manifest", path.display())));
     }
-    let mut store = SafetensorsStore::from_bytes(Some(bytes));
-    module
-        .load_from(&mut store)
-        .map_err(|e| Error::Invalid(format!("{}: cannot load it into this network ({e})", path.display())))?;
-    Ok(())
+    Ok(bytes)
 }
 
 /// Rewrites a safetensors file's JSON header with sorted keys (burn writes its metadata from a
@@ -123,11 +128,7 @@ pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
     if header.format != FORMAT {
         return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
     }
-    let bytes = read("actor.safetensors")?;
-    let (actual, recorded) = crate::datasets::checksums(&dir.join("actor.safetensors"))?;
-    if recorded.as_ref().is_some_and(|r| r != &actual) {
-        return Err(Error::Invalid(format!("{}: actor.safetensors differs from its manifest", dir.display())));
-    }
+    let bytes = read_verified(&dir.join("actor.safetensors"))?;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
     let bad = |e: burn::store::SafetensorsStoreError| {
