@@ -446,6 +446,8 @@ impl OfflineAlgorithm for Voce {
         let q = host(self.critic_target.min(obs_e.clone(), a_e.clone()));
         let c = host(self.cost_target.min(obs_e, a_e.clone()));
         let c_hat = self.budget.threshold * self.cfg.cost_scale as f64;
+        // The E-step's mean cost estimate: λ leaves its floor only once this passes ĉ.
+        let mean_c = c.iter().map(|&v| v as f64).sum::<f64>() / c.len().max(1) as f64;
         let (eta, lambda) = solve_dual(&q, &c, n_e, self.cfg.dual_constraint, c_hat, (self.eta, self.lambda), 20);
         self.eta = eta;
         self.lambda = lambda;
@@ -481,6 +483,7 @@ impl OfflineAlgorithm for Voce {
             ("cost_gap", gap_c),
             ("m_loss", m_loss),
             ("eta", eta),
+            ("qc", mean_c),
             ("lambda", lambda),
         ]
     }
