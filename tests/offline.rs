@@ -416,3 +416,46 @@ fn bc_in_row_blocks_follows_one_block_and_ignores_the_thread_count() {
         assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "loss {p} vs {q}");
     }
 }
+
+/// `pessimistic_cost` reads the twin cost critics by their larger member, in the backup as in
+/// the actor's priced cost: after the same 200 updates from the same seed, C-CRR's and
+/// BCQ-Lag's estimate of their policy's cost is higher than with the reference's smaller one.
+#[test]
+fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_ones() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let h = vec![16, 16];
+    let budget = Budget::new(5.0, 0.99, 25);
+    let last_qc = |algo: &mut dyn OfflineAlgorithm| {
+        let mut qc = f64::NAN;
+        for _ in 0..200 {
+            qc = algo.update(&data).iter().find(|(k, _)| *k == "qc").unwrap().1;
+        }
+        qc
+    };
+    let crr = |pessimistic_cost| {
+        let cfg = CCrrConfig {
+            hidden: h.clone(),
+            batch_size: 32,
+            sample_action_num: 3,
+            pessimistic_cost,
+            ..Default::default()
+        };
+        last_qc(&mut CCrr::new(&data, cfg, 0, budget))
+    };
+    let (low, high) = (crr(false), crr(true));
+    assert!(high > low, "C-CRR: pessimistic {high} vs optimistic {low}");
+    let bcq = |pessimistic_cost| {
+        let cfg = BcqLagConfig {
+            hidden: h.clone(),
+            vae_hidden: h.clone(),
+            batch_size: 32,
+            sample_action_num: 3,
+            pessimistic_cost,
+            ..Default::default()
+        };
+        last_qc(&mut BcqLag::new(&data, cfg, 0, budget))
+    };
+    let (low, high) = (bcq(false), bcq(true));
+    assert!(high > low, "BCQ-Lag: pessimistic {high} vs optimistic {low}");
+}

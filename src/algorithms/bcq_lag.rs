@@ -46,6 +46,10 @@ pub struct BcqLagConfig {
     pub pid: [f64; 3],
     pub reward_scale: f32,
     pub cost_scale: f32,
+    /// Read the cost lists pessimistically: the soft clipped backup's weight `lambda_soft` on
+    /// the larger list, and the larger one in the actor's Q_c (OSRL: the smaller, as for rewards,
+    /// an optimism that compounds through the backup; results/offline-safe-pointgoal1-sac.md).
+    pub pessimistic_cost: bool,
     /// OSRL's cost backup without the done mask.
     pub cost_without_done_mask: bool,
     /// OSRL's `done = terminal | timeout`.
@@ -72,6 +76,7 @@ impl Default for BcqLagConfig {
             pid: [0.1, 0.003, 0.001],
             reward_scale: 0.1,
             cost_scale: 1.0,
+            pessimistic_cost: false,
             cost_without_done_mask: false,
             done_on_timeout: false,
             normalize_observations: false,
@@ -142,12 +147,21 @@ impl BcqLag {
         vae.decode(obs, z)
     }
 
-    /// BCQ's soft clipped double-Q backup value over N candidates per next state: [B, 1].
-    fn backup(&self, target: &QEnsemble, next_rep: Tensor<2>, a_next: Tensor<2>, bsz: usize) -> Tensor<2> {
+    /// BCQ's soft clipped double-Q backup value over N candidates per next state: [B, 1];
+    /// `pessimistic` puts the weight `lambda_soft` on the larger list instead of the smaller.
+    fn backup(
+        &self,
+        target: &QEnsemble,
+        next_rep: Tensor<2>,
+        a_next: Tensor<2>,
+        bsz: usize,
+        pessimistic: bool,
+    ) -> Tensor<2> {
         let n = self.cfg.sample_action_num.max(1);
         let (q1, q2) = target.double_min(next_rep, a_next);
         let l = self.cfg.lambda_soft;
-        let q = q1.clone().min_pair(q2.clone()) * l + q1.max_pair(q2) * (1.0 - l);
+        let (low, high) = (q1.clone().min_pair(q2.clone()), q1.max_pair(q2));
+        let q = if pessimistic { high * l + low * (1.0 - l) } else { low * l + high * (1.0 - l) };
         q.reshape([bsz, n]).max_dim(1)
     }
 }
@@ -174,9 +188,12 @@ impl OfflineAlgorithm for BcqLag {
         let a_next = perturb(&self.perturbation_target, next_rep.clone(), proposed, self.cfg.phi);
         let gamma = self.cfg.gamma as f32;
         let y = tb.rewards
-            + tb.not_done.clone() * self.backup(&self.critic_target, next_rep.clone(), a_next.clone(), bsz) * gamma;
+            + tb.not_done.clone()
+                * self.backup(&self.critic_target, next_rep.clone(), a_next.clone(), bsz, false)
+                * gamma;
         let cost_mask = if self.cfg.cost_without_done_mask { tb.not_done.ones_like() } else { tb.not_done };
-        let yc = tb.costs + cost_mask * self.backup(&self.cost_target, next_rep, a_next, bsz) * gamma;
+        let yc = tb.costs
+            + cost_mask * self.backup(&self.cost_target, next_rep, a_next, bsz, self.cfg.pessimistic_cost) * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
         let ((critic, critic_loss), (cost_critic, cost_loss)) = regress_both(
             (&mut self.critic_opt, &mut self.cost_opt),
@@ -194,7 +211,7 @@ impl OfflineAlgorithm for BcqLag {
         let a = perturb(&self.perturbation, b.obs.clone(), proposed, self.cfg.phi);
         let (q1, q2) = self.critic.double_min(b.obs.clone(), a.clone());
         let (c1, c2) = self.cost_critic.double_min(b.obs, a);
-        let qc = c1.min_pair(c2);
+        let qc = if self.cfg.pessimistic_cost { c1.max_pair(c2) } else { c1.min_pair(c2) };
         let mean_qc = scalar(qc.clone().detach().mean());
         let lambda = self.pid.control(mean_qc, self.budget.threshold) as f32;
         let actor_loss = q1.min_pair(q2).mean().neg() + (qc - self.budget.threshold as f32).mean() * lambda;

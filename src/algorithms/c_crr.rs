@@ -43,6 +43,10 @@ pub struct CCrrConfig {
     pub cost_scale: f32,
     pub done_on_timeout: bool,
     pub normalize_observations: bool,
+    /// Read the twin cost critics pessimistically (the larger, in the cost target, J_c and A_c)
+    /// instead of OmniSafe's smaller one, whose optimism compounds through the backup and leaves
+    /// Q_c under the data's discounted cost (results/offline-safe-pointgoal1-sac.md).
+    pub pessimistic_cost: bool,
 }
 
 impl Default for CCrrConfig {
@@ -64,6 +68,7 @@ impl Default for CCrrConfig {
             cost_scale: 1.0,
             done_on_timeout: false,
             normalize_observations: false,
+            pessimistic_cost: false,
         }
     }
 }
@@ -124,7 +129,8 @@ impl OfflineAlgorithm for CCrr {
         let (a_next, _) = actor_v.sample(tb.next_obs.clone(), normal(&mut self.rng, bsz, ad, &base));
         let gamma = self.cfg.gamma as f32;
         let y = tb.rewards + tb.not_done.clone() * self.critic_target.min(tb.next_obs.clone(), a_next.clone()) * gamma;
-        let yc = tb.costs + tb.not_done * self.cost_target.min(tb.next_obs, a_next) * gamma;
+        let pessimistic = self.cfg.pessimistic_cost;
+        let yc = tb.costs + tb.not_done * self.cost_target.cost_estimate(pessimistic, tb.next_obs, a_next) * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
         let b = data.batch(&idx, rs, cs, dt, &device);
@@ -144,11 +150,11 @@ impl OfflineAlgorithm for CCrr {
         let obs_rep = repeat_rows(obs.clone(), m);
         let (a_k, _) = actor_v.sample(obs_rep.clone(), normal(&mut self.rng, bsz * m, ad, &base));
         let v_r = critic_v.min(obs_rep.clone(), a_k.clone()).reshape([bsz, m]).mean_dim(1);
-        let qc_k = cost_v.min(obs_rep, a_k);
+        let qc_k = cost_v.cost_estimate(pessimistic, obs_rep, a_k);
         let j_c = scalar(qc_k.clone().mean());
         let v_c = qc_k.reshape([bsz, m]).mean_dim(1);
         let a_r = host(critic_v.min(obs.clone(), tb.actions.clone()) - v_r);
-        let a_c = host(cost_v.min(obs, tb.actions) - v_c);
+        let a_c = host(cost_v.cost_estimate(pessimistic, obs, tb.actions) - v_c);
         let w: Vec<f32> = a_r
             .iter()
             .zip(&a_c)

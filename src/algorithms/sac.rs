@@ -186,11 +186,6 @@ impl Lagrange {
     }
 }
 
-/// The twin cost critics read as one estimate: the larger (pessimistic) or the smaller.
-fn cost_estimate(critics: &QEnsemble, pessimistic: bool, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
-    if pessimistic { critics.max(obs, act) } else { critics.min(obs, act) }
-}
-
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct UpdateStats {
     pub critic_loss: f64,
@@ -420,7 +415,7 @@ impl Sac {
 
         let yc = match (&self.cost_target, self.cost_critic.is_some()) {
             (Some(ct), true) => {
-                let qc_next = cost_estimate(ct, self.cfg.pessimistic_cost, next, next_a);
+                let qc_next = ct.cost_estimate(self.cfg.pessimistic_cost, next, next_a);
                 let yc = tensor2(b.cost.clone(), n, 1, &self.base) + not_done_t * qc_next * self.cfg.cost_gamma as f32;
                 Some(tensor2(values(yc), n, 1, &self.device))
             }
@@ -475,7 +470,7 @@ fn actor_step(
     let q = critic.min(obs.clone(), a_new.clone());
     let mut loss = (logp.clone() * alpha - q).mean();
     if let Some((cc, lambda)) = cost {
-        loss = loss + cost_estimate(cc, cfg.pessimistic_cost, obs, a_new).mean() * lambda;
+        loss = loss + cc.cost_estimate(cfg.pessimistic_cost, obs, a_new).mean() * lambda;
     }
     let loss_value = values(loss.clone())[0] as f64;
     let logp_host = values(logp.detach());

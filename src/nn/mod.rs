@@ -157,6 +157,11 @@ impl QEnsemble {
         it.fold(first, |m, q| m.max_pair(q))
     }
 
+    /// Cost critics read as one estimate: the larger member (pessimistic) or the smaller.
+    pub fn cost_estimate(&self, pessimistic: bool, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
+        if pessimistic { self.max(obs, act) } else { self.min(obs, act) }
+    }
+
     /// State-value members (built with `act = 0`): one [batch, 1] tensor each.
     pub fn forward_state(&self, obs: Tensor<2>) -> Vec<Tensor<2>> {
         self.nets.iter().map(|n| n.forward(obs.clone())).collect()
