@@ -130,6 +130,15 @@ fn safe_training_without_a_cost_limit_is_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The rows of a bench's `results.csv` for one policy label, split into cells.
+fn policy_rows(out: &std::path::Path, policy: &str) -> Vec<Vec<String>> {
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    csv.lines()
+        .filter(|l| l.contains(&format!("\"{policy}\"")))
+        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
+        .collect()
+}
+
 #[test]
 fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     let dir = std::env::temp_dir().join(format!("offsafe-bench-grid-{}", std::process::id()));
@@ -172,13 +181,8 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
     assert_eq!(log.lines().filter(|l| l.starts_with("trained ")).count(), 3, "{log}");
     // The same BC evaluation scored against both limits: C/20 and C/40.
-    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
-    let bc: Vec<Vec<String>> = csv
-        .lines()
-        .filter(|l| l.contains("\"bc (1 seed)\""))
-        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
-        .collect();
-    assert_eq!(bc.len(), 2, "{csv}");
+    let bc = policy_rows(&out, "bc (1 seed)");
+    assert_eq!(bc.len(), 2, "{bc:?}");
     assert_eq!((bc[0][1].as_str(), bc[1][1].as_str()), ("20", "40"));
     assert_eq!(bc[0][4], bc[1][4], "one evaluation");
     let cost: f64 = bc[0][4].split(' ').next().unwrap().parse().unwrap();
@@ -249,13 +253,8 @@ fn bench_trains_a_safe_algorithm_unconstrained_once_and_scores_it_at_every_limit
     let config = std::fs::read_to_string(out.join("runs/bcq-lag@unconstrained-tiny-s0/config.toml")).unwrap();
     assert!(config.contains("hidden = [32, 32]"), "{config}");
     // One evaluation of the variant, scored against each κ (κ = 0: (C + 1) / 1).
-    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
-    let rows: Vec<Vec<String>> = csv
-        .lines()
-        .filter(|l| l.contains("\"bcq-lag@unconstrained (1 seed)\""))
-        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
-        .collect();
-    assert_eq!(rows.len(), 2, "{csv}");
+    let rows = policy_rows(&out, "bcq-lag@unconstrained (1 seed)");
+    assert_eq!(rows.len(), 2, "{rows:?}");
     assert_eq!(rows[0][4], rows[1][4], "one evaluation");
     let cost: f64 = rows[0][4].split(' ').next().unwrap().parse().unwrap();
     assert_eq!(rows[0][6], format!("{:.2}", cost + 1.0));
