@@ -317,7 +317,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                     jobs.push(Job {
                         algo: algo.clone(),
                         recipe: recipe.name.clone(),
-                        kappa,
+                        kappa: train_kappa,
                         seed,
                         args: TrainArgs {
                             algo: algo_enum.algo,
