@@ -337,7 +337,7 @@ fn a_run_goes_on_from_a_checkpoints_critics() {
     assert_ne!(read(&fresh, "critic.safetensors"), read(&kept, "critic.safetensors"));
     // SAC-Lag from a SAC checkpoint: reward critics loaded, cost critics fresh (and saved).
     let (ok, err, lag) = go_on("lag", &["--algo", "sac-lag", "--cost-limit", "5"], "init_critics = true\n");
-    assert!(ok, "{err}");
+    assert!(ok && err.contains("has no cost critics (a SAC checkpoint); they start fresh"), "{err}");
     assert_eq!(read(&lag, "critic.safetensors"), read(&kept, "critic.safetensors"));
     assert!(lag.join("final/cost_critic.safetensors").exists());
     let (ok, err, _) = online_in(

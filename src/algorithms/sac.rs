@@ -603,8 +603,8 @@ fn train_inner(
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
     if let Some(dir) = &cfg.init_policy {
         norm = agent.load_actor(Path::new(dir), env_id)?;
-        if cfg.init_critics {
-            agent.load_critics(Path::new(dir))?;
+        if cfg.init_critics && !agent.load_critics(Path::new(dir))? && cfg.cost_limit.is_some() {
+            eprintln!("init_critics: {dir} has no cost critics (a SAC checkpoint); they start fresh");
         }
     } else if cfg.init_critics {
         return Err(Error::Invalid("init_critics = true needs init_policy (the checkpoint to take them from)".into()));
