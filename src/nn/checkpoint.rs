@@ -50,16 +50,12 @@ pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Res
 }
 
 pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()> {
-    let mut store = SafetensorsStore::from_bytes(None);
+    let weights = dir.join("actor.safetensors");
     match (actor, &header.actor) {
-        (Actor::Gaussian(a), ActorKind::TanhGaussian) => a.save_into(&mut store),
-        (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => net.save_into(&mut store),
+        (Actor::Gaussian(a), ActorKind::TanhGaussian) => save_module(&weights, a)?,
+        (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => save_module(&weights, net)?,
         _ => return Err(Error::Invalid("the header's actor kind does not match the network".into())),
     }
-    .map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
-    let bytes = store.get_bytes().map_err(|e| Error::Invalid(format!("cannot serialize the actor: {e}")))?;
-    let bytes = canonical_safetensors(&bytes)?;
-    crate::datasets::write_atomic(&dir.join("actor.safetensors"), &bytes)?;
     let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
     crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
     Ok(())
