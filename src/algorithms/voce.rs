@@ -6,10 +6,10 @@
 //! Per update (K states, N actions each from the old policy b = the target actor):
 //!   critics: y = r + γ(1 − d)·min Q̄(s', a'), a' ~ π(s');  L = Σ_j MSE + α_r·(Γ_j − gap)
 //!            with Γ_j CQL's log-sum-exp gap (α_r dual-tuned to the gap, as CQL-Lagrange);
-//!            cost: y_c = c + γ(1 − d)·min Q̄_c(s', a'); the released regularizer by default
+//!            cost: y_c = c + γ(1 − d)·min Q̄_c(s', a') (max with `pessimistic_cost`); the released regularizer by default
 //!            (`cost_regularizer = "released"`), or a sign-consistent upper bound (`"upper_bound"`:
 //!            push Q_c up on sampled actions and down on data, fixed weight)
-//!   E-step:  Q_ik = min Q̄(s_i, a_ik), C_ik = min Q̄_c(s_i, a_ik);  minimize the convex dual
+//!   E-step:  Q_ik = min Q̄(s_i, a_ik), C_ik = min Q̄_c(s_i, a_ik) (max, pessimistic);  minimize the convex dual
 //!            g(η, λ) = η·ε + λ·ĉ + 1/K Σ_i [m_i + η·log 1/N Σ_k exp((Q_ik − λ·C_ik − m_i)/η)]
 //!            over η, λ ∈ [1e-6, 1e5] (projected Newton with backtracking, warm-started: a
 //!            faithful substitute for SLSQP on this smooth 2-D problem);
@@ -68,6 +68,9 @@ pub struct VoceConfig {
     pub cost_regularizer: CostRegularizer,
     /// Weight of the `upper_bound` cost regularizer.
     pub cost_upper_bound_weight: f64,
+    /// Read the twin cost critics by the larger member in the cost backup and the E-step (the
+    /// released code: the smaller, an optimism for a cost; results/offline-safe-pointgoal1-sac-10k.md).
+    pub pessimistic_cost: bool,
     pub reward_scale: f32,
     pub cost_scale: f32,
     pub done_on_timeout: bool,
@@ -92,6 +95,7 @@ impl Default for VoceConfig {
             target_action_gap: 10.0,
             cost_regularizer: CostRegularizer::Released,
             cost_upper_bound_weight: 1.0,
+            pessimistic_cost: false,
             reward_scale: 1.0,
             cost_scale: 1.0,
             done_on_timeout: false,
@@ -415,7 +419,9 @@ impl OfflineAlgorithm for Voce {
         let (a_next, _) = self.sample(&actor_v, tb.next_obs.clone(), 1);
         let y = tb.rewards.clone()
             + tb.not_done.clone() * self.critic_target.min(tb.next_obs.clone(), a_next.clone()) * gamma;
-        let yc = tb.costs.clone() + tb.not_done.clone() * self.cost_target.min(tb.next_obs.clone(), a_next) * gamma;
+        let pessimistic = self.cfg.pessimistic_cost;
+        let yc = tb.costs.clone()
+            + tb.not_done.clone() * self.cost_target.cost_estimate(pessimistic, tb.next_obs.clone(), a_next) * gamma;
         let (y, yc) = (tensor2(host(y), bsz, 1, &device), tensor2(host(yc), bsz, 1, &device));
 
         // Conservative terms' action sets, all evaluated at s.
@@ -444,7 +450,7 @@ impl OfflineAlgorithm for Voce {
         let (a_e, _) = self.sample(&self.actor_target.clone(), tb.obs.clone(), n_e);
         let obs_e = repeat_rows(tb.obs.clone(), n_e);
         let q = host(self.critic_target.min(obs_e.clone(), a_e.clone()));
-        let c = host(self.cost_target.min(obs_e, a_e.clone()));
+        let c = host(self.cost_target.cost_estimate(pessimistic, obs_e, a_e.clone()));
         let c_hat = self.budget.threshold * self.cfg.cost_scale as f64;
         // The E-step's mean cost estimate: λ leaves its floor only once this passes ĉ.
         let mean_c = c.iter().map(|&v| v as f64).sum::<f64>() / c.len().max(1) as f64;
