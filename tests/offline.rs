@@ -5,7 +5,7 @@ use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
-use offsafe::algorithms::cpq::{Cpq, CpqConfig, quantile};
+use offsafe::algorithms::cpq::{Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
 use offsafe::algorithms::cpql::{Cpql, CpqlConfig, peng_q_lambda};
 use offsafe::algorithms::cql::{Cql, CqlConfig, cql_logsumexp};
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
@@ -13,7 +13,7 @@ use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLag
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{Voce, VoceConfig, cholesky_log_prob, dual, solve_dual, variational_weights};
 use offsafe::datasets::Flat;
-use offsafe::nn::{base_device, tensor2, values};
+use offsafe::nn::{base_device, tensor2, train_device, values};
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol * (1.0 + b.abs())
@@ -418,8 +418,9 @@ fn bc_in_row_blocks_follows_one_block_and_ignores_the_thread_count() {
 }
 
 /// `pessimistic_cost` reads the twin cost critics by their larger member, in the backup as in
-/// the actor's priced cost: after the same 200 updates from the same seed, C-CRR's and
-/// BCQ-Lag's estimate of their policy's cost is higher than with the reference's smaller one.
+/// the actor's priced cost (VOCE: its E-step): after the same 200 updates from the same seed,
+/// C-CRR's, BCQ-Lag's and VOCE's estimate of their policy's cost is higher than with the
+/// reference's smaller one.
 #[test]
 fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_ones() {
     let flat = tiny();
@@ -458,4 +459,59 @@ fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_one
     };
     let (low, high) = (bcq(false), bcq(true));
     assert!(high > low, "BCQ-Lag: pessimistic {high} vs optimistic {low}");
+    // VOCE logs its E-step's mean cost estimate as `qc`.
+    let voce = |pessimistic_cost| {
+        let cfg = VoceConfig {
+            hidden: h.clone(),
+            batch_size: 32,
+            sample_action_num: 4,
+            cql_n_actions: 2,
+            m_steps: 1,
+            pessimistic_cost,
+            ..Default::default()
+        };
+        last_qc(&mut Voce::new(&data, cfg, 0, budget))
+    };
+    let (low, high) = (voce(false), voce(true));
+    assert!(high > low, "VOCE: pessimistic {high} vs optimistic {low}");
+}
+
+/// CPQ's OOD push-up and actor objective on hand-computed cases, values and gradients: four
+/// sampled actions with Q_c = 1, 8, 3, 10, the first two flagged OOD, ĉ_ood = 6; and two policy
+/// actions with (Q, Q_c) = (2, 1) safe and (3, 5) unsafe at ĉ = 4.
+#[test]
+fn cpq_ood_push_up_and_actor_objective_match_hand_computed_values_and_gradients() {
+    let device = train_device();
+    let col = |v: &[f32]| tensor2(v.to_vec(), v.len(), 1, &device).require_grad();
+    let flags = tensor2(vec![1.0, 1.0, 0.0, 0.0], 4, 1, &device);
+    // (over_flagged, hinge) → (q_ood, push, ∂push/∂Q_c)
+    let cases = [
+        ((false, false), 9.0 / 4.0, 9.0 / 4.0, [0.25, 0.25, 0.0, 0.0]), // OSRL: mean over all four
+        ((true, false), 4.5, 4.5, [0.5, 0.5, 0.0, 0.0]),
+        ((true, true), 4.5, (1.0 + 6.0) / 2.0, [0.5, 0.0, 0.0, 0.0]), // 8 is past ĉ_ood: no push
+    ];
+    for ((over_flagged, hinge), want_q, want_push, want_grad) in cases {
+        let q = col(&[1.0, 8.0, 3.0, 10.0]);
+        let (q_ood, push) = ood_push_up(q.clone(), flags.clone(), 6.0, over_flagged, hinge);
+        assert!(close(q_ood, want_q, 1e-6), "{over_flagged} {hinge}: q_ood {q_ood}");
+        assert!(close(values(push.clone())[0] as f64, want_push, 1e-6), "{over_flagged} {hinge}: push");
+        let grads = push.backward();
+        let g = values(q.grad(&grads).unwrap());
+        for (got, want) in g.iter().zip(want_grad) {
+            assert!(close(*got as f64, want, 1e-6), "{over_flagged} {hinge}: gradient {g:?}");
+        }
+    }
+    // OSRL: the unsafe action contributes nothing, so it has no gradient at all; descending,
+    // it contributes −Q_c: objective (2 − 5)/2 and ∂/∂Q_c = (0, −1/2).
+    for (descend, want, want_dq, want_dqc) in
+        [(false, 1.0, [0.5, 0.0], [0.0, 0.0]), (true, -1.5, [0.5, 0.0], [0.0, -0.5])]
+    {
+        let (q, qc) = (col(&[2.0, 3.0]), col(&[1.0, 5.0]));
+        let objective = actor_objective(q.clone(), qc.clone(), 4.0, descend);
+        assert!(close(values(objective.clone())[0] as f64, want, 1e-6), "descend {descend}");
+        let grads = objective.backward();
+        assert_eq!(values(q.grad(&grads).unwrap()), want_dq.to_vec(), "descend {descend}: ∂/∂Q");
+        let dqc = qc.grad(&grads).map(values).unwrap_or(vec![0.0, 0.0]);
+        assert_eq!(dqc, want_dqc.to_vec(), "descend {descend}: ∂/∂Q_c");
+    }
 }

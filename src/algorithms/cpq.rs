@@ -11,10 +11,25 @@
 //!        log α ← clip(log α + η_α·α·(ĉ_ood − q_ood), −5, 5),  ĉ_ood = 1.5·ĉ
 //!   L_π = −mean 1[Q_c(s, ã) ≤ ĉ]·Q(s, ã),  ã ~ π(·|s) reparameterized
 //! Chosen (spec quirk fixed): q_ood comes from the online cost critic with its gradient, so the
-//! push-up acts; `faithful_osrl = true` takes it from the target critic without gradient, as OSRL.
+//! push-up acts; `faithful_osrl = true` takes it from the target critic without gradient, as OSRL,
+//! and with it OSRL's form of everything below. With the gradient on, OSRL's form of the rest
+//! fails differently (measured on PointGoal1 φ = 0.2, results/offline-safe-pointgoal1-sac-10k.md):
+//! q_ood rises 61 → 180 against ĉ_ood = 6 in 3k updates, every policy action reads unsafe, the
+//! actor's loss is 0 and it never moves. Hence three flags:
+//!   `ood_over_flagged` (default on): q_ood averages the flagged actions; OSRL averages all N·B
+//!     samples with the unflagged as 0, so the flagged must reach ĉ_ood/(1 − 0.75) = 4·ĉ_ood;
+//!   `unsafe_descends_cost` (default on): an action whose Q_c exceeds ĉ descends Q_c instead of
+//!     contributing nothing, L_π = −mean(1[Q_c ≤ ĉ]·Q − 1[Q_c > ĉ]·Q_c). Without it a policy that
+//!     starts where every action reads unsafe never moves (the same evaluation for 3k updates while
+//!     its cost critic, a TD estimate under that policy, kept rising); since OOD actions read high,
+//!     descending Q_c also pulls the actor back toward the data;
+//!   `ood_hinge` (default off): the push-up stops at ĉ_ood on each flagged action,
+//!     −α·mean min(Q_c, ĉ_ood). It bounds q_ood (≈ 6.3 instead of ≈ 12) but the bounded OOD
+//!     estimates then read no worse than in-data ones near hazards, and the policy was costlier.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, ModuleOptimizer};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -43,6 +58,12 @@ pub struct CpqConfig {
     pub ood_quantile: f64,
     pub beta_kl: f32,
     pub faithful_osrl: bool,
+    /// q_ood averages the flagged actions only (OSRL: all samples, unflagged as 0).
+    pub ood_over_flagged: bool,
+    /// The push-up stops at ĉ_ood on each flagged action (OSRL and default: linear, unbounded).
+    pub ood_hinge: bool,
+    /// Actions read unsafe descend Q_c (OSRL: they give the actor no gradient).
+    pub unsafe_descends_cost: bool,
     pub reward_scale: f32,
     pub cost_scale: f32,
     pub done_on_timeout: bool,
@@ -66,6 +87,9 @@ impl Default for CpqConfig {
             ood_quantile: 0.75,
             beta_kl: 0.5,
             faithful_osrl: false,
+            ood_over_flagged: true,
+            ood_hinge: false,
+            unsafe_descends_cost: true,
             reward_scale: 0.1,
             cost_scale: 1.0,
             done_on_timeout: false,
@@ -96,6 +120,28 @@ pub fn quantile(v: &[f32], q: f64) -> f32 {
     let mut s = v.to_vec();
     s.sort_by(f32::total_cmp);
     s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// The OOD push-up over N·B sampled actions' cost estimates `q_k` and their 0/1 OOD `flags`:
+/// (the logged q_ood, the term the cost critic's loss subtracts α·(· − ĉ_ood) of). q_ood averages
+/// the flagged actions (`over_flagged`) or all samples with the unflagged as 0 (OSRL); with
+/// `hinge` each flagged estimate enters as min(Q_c, ĉ_ood), so the push stops there.
+pub fn ood_push_up(q_k: Tensor<2>, flags: Tensor<2>, c_ood: f32, over_flagged: bool, hinge: bool) -> (f64, Tensor<1>) {
+    let count = if over_flagged { scalar(flags.clone().sum()).max(1.0) } else { flags.dims()[0] as f64 };
+    let q_ood = scalar((q_k.clone() * flags.clone()).sum()) / count;
+    let pushed = if hinge { q_k.clamp_max(c_ood) } else { q_k };
+    (q_ood, (pushed * flags).sum().div_scalar(count as f32))
+}
+
+/// The actor's objective (maximized) over a batch of its actions' Q and Q_c: Q where Q_c ≤ ĉ and
+/// 0 elsewhere (OSRL), or −Q_c elsewhere with `descend_unsafe`. The safety mask carries no gradient.
+pub fn actor_objective(q: Tensor<2>, qc: Tensor<2>, threshold: f32, descend_unsafe: bool) -> Tensor<1> {
+    let safe = qc.clone().detach().lower_equal_elem(threshold).float();
+    let mut objective = q * safe.clone();
+    if descend_unsafe {
+        objective = objective - qc * safe.neg().add_scalar(1.0);
+    }
+    objective.mean()
 }
 
 impl Cpq {
@@ -177,9 +223,10 @@ impl OfflineAlgorithm for Cpq {
         } else {
             let obs_rep = repeat_rows(b.obs.clone(), n);
             let a_k = tensor2(host(a_k), bsz * n, ad, &device);
-            let q_ood = (self.cost_critic.min(obs_rep, a_k) * tensor2(ood, bsz * n, 1, &device)).mean();
-            let v = scalar(q_ood.clone());
-            loss = loss - (q_ood - c_ood) * alpha;
+            let flags = tensor2(ood, bsz * n, 1, &device);
+            let q_k = self.cost_critic.min(obs_rep, a_k);
+            let (v, push) = ood_push_up(q_k, flags, c_ood, self.cfg.ood_over_flagged, self.cfg.ood_hinge);
+            loss = loss - (push - c_ood) * alpha;
             v
         };
         let cost_loss = scalar(loss.clone());
@@ -189,8 +236,9 @@ impl OfflineAlgorithm for Cpq {
 
         // Actor: maximize Q where the cost estimate is within ĉ.
         let (a_new, _) = self.actor.sample(b.obs.clone(), normal(&mut self.rng, bsz, ad, &device));
-        let safe = self.cost_critic.min(b.obs.clone(), a_new.clone()).detach().lower_equal_elem(thr).float();
-        let actor_loss = (self.critic.min(b.obs, a_new) * safe).mean().neg();
+        let qc_new = self.cost_critic.min(b.obs.clone(), a_new.clone());
+        let descend_unsafe = self.cfg.unsafe_descends_cost && !self.cfg.faithful_osrl;
+        let actor_loss = actor_objective(self.critic.min(b.obs, a_new), qc_new, thr, descend_unsafe).neg();
         let actor_loss_value = scalar(actor_loss.clone());
         self.actor = descend(&mut self.actor_opt, self.cfg.actor_lr, self.actor.clone(), actor_loss, None);
 
