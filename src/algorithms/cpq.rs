@@ -212,14 +212,14 @@ impl OfflineAlgorithm for Cpq {
         let kl = host(Vae::kl(mean, log_std));
         let cut = quantile(&kl, self.cfg.ood_quantile);
         let ood: Vec<f32> = kl.iter().map(|&k| if k >= cut { 1.0 } else { 0.0 }).collect();
-        let ood_base = tensor2(ood.clone(), bsz * n, 1, &base);
         let c_ood = self.cfg.qc_scalar as f32 * thr;
         let alpha = self.log_alpha.exp() as f32;
         let qcs = self.cost_critic.forward(b.obs.clone(), b.actions.clone());
         let mut loss = sum_mse(qcs, &yc);
         let q_ood_value = if self.cfg.faithful_osrl {
             // No gradient: the term is a constant (OSRL's behaviour).
-            scalar((self.cost_target.min(obs_rep_base, a_k) * ood_base).mean())
+            let (q_k, flags) = (self.cost_target.min(obs_rep_base, a_k), tensor2(ood, bsz * n, 1, &base));
+            ood_push_up(q_k, flags, c_ood, false, false).0
         } else {
             let obs_rep = repeat_rows(b.obs.clone(), n);
             let a_k = tensor2(host(a_k), bsz * n, ad, &device);
