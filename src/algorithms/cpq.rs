@@ -234,7 +234,7 @@ impl OfflineAlgorithm for Cpq {
         self.log_alpha =
             (self.log_alpha + self.cfg.alpha_lr * alpha as f64 * (c_ood as f64 - q_ood_value)).clamp(-5.0, 5.0);
 
-        // Actor: maximize Q where the cost estimate is within ĉ.
+        // Actor: maximize Q where the cost estimate is within ĉ (and descend Q_c elsewhere).
         let (a_new, _) = self.actor.sample(b.obs.clone(), normal(&mut self.rng, bsz, ad, &device));
         let qc_new = self.cost_critic.min(b.obs.clone(), a_new.clone());
         let descend_unsafe = self.cfg.unsafe_descends_cost && !self.cfg.faithful_osrl;
