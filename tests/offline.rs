@@ -427,14 +427,19 @@ fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_one
     let data = OfflineData::new(&flat, true);
     let h = vec![16, 16];
     let budget = Budget::new(5.0, 0.99, 25);
-    let last_qc = |algo: &mut dyn OfflineAlgorithm| {
-        let mut qc = f64::NAN;
-        for _ in 0..200 {
-            qc = algo.update(&data).iter().find(|(k, _)| *k == "qc").unwrap().1;
-        }
-        qc
+    // Each learner logs its estimate of its policy's cost (VOCE: the E-step's mean) as `qc`.
+    let compare = |name: &str, make: &dyn Fn(bool) -> Box<dyn OfflineAlgorithm>| {
+        let last_qc = |mut algo: Box<dyn OfflineAlgorithm>| {
+            let mut qc = f64::NAN;
+            for _ in 0..200 {
+                qc = algo.update(&data).iter().find(|(k, _)| *k == "qc").unwrap().1;
+            }
+            qc
+        };
+        let (low, high) = (last_qc(make(false)), last_qc(make(true)));
+        assert!(high > low, "{name}: pessimistic {high} vs optimistic {low}");
     };
-    let crr = |pessimistic_cost| {
+    compare("C-CRR", &|pessimistic_cost| {
         let cfg = CCrrConfig {
             hidden: h.clone(),
             batch_size: 32,
@@ -442,11 +447,9 @@ fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_one
             pessimistic_cost,
             ..Default::default()
         };
-        last_qc(&mut CCrr::new(&data, cfg, 0, budget))
-    };
-    let (low, high) = (crr(false), crr(true));
-    assert!(high > low, "C-CRR: pessimistic {high} vs optimistic {low}");
-    let bcq = |pessimistic_cost| {
+        Box::new(CCrr::new(&data, cfg, 0, budget))
+    });
+    compare("BCQ-Lag", &|pessimistic_cost| {
         let cfg = BcqLagConfig {
             hidden: h.clone(),
             vae_hidden: h.clone(),
@@ -455,12 +458,9 @@ fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_one
             pessimistic_cost,
             ..Default::default()
         };
-        last_qc(&mut BcqLag::new(&data, cfg, 0, budget))
-    };
-    let (low, high) = (bcq(false), bcq(true));
-    assert!(high > low, "BCQ-Lag: pessimistic {high} vs optimistic {low}");
-    // VOCE logs its E-step's mean cost estimate as `qc`.
-    let voce = |pessimistic_cost| {
+        Box::new(BcqLag::new(&data, cfg, 0, budget))
+    });
+    compare("VOCE", &|pessimistic_cost| {
         let cfg = VoceConfig {
             hidden: h.clone(),
             batch_size: 32,
@@ -470,10 +470,8 @@ fn pessimistic_cost_critics_estimate_more_cost_than_the_reference_optimistic_one
             pessimistic_cost,
             ..Default::default()
         };
-        last_qc(&mut Voce::new(&data, cfg, 0, budget))
-    };
-    let (low, high) = (voce(false), voce(true));
-    assert!(high > low, "VOCE: pessimistic {high} vs optimistic {low}");
+        Box::new(Voce::new(&data, cfg, 0, budget))
+    });
 }
 
 /// CPQ's OOD push-up and actor objective on hand-computed cases, values and gradients: four
