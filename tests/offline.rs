@@ -11,7 +11,9 @@ use offsafe::algorithms::cql::{Cql, CqlConfig, cql_logsumexp};
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
-use offsafe::algorithms::voce::{Voce, VoceConfig, cholesky_log_prob, dual, solve_dual, variational_weights};
+use offsafe::algorithms::voce::{
+    Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta, variational_weights,
+};
 use offsafe::datasets::Flat;
 use offsafe::nn::{base_device, tensor2, train_device, values};
 
@@ -113,6 +115,33 @@ fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
     for row in w.chunks(n) {
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     }
+}
+
+#[test]
+fn voce_persistent_lambda_solves_eta_alone_and_steps_lambda_by_the_expected_cost() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let (k, n) = (5, 6);
+    let q: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..3.0)).collect();
+    let c: Vec<f32> = (0..k * n).map(|_| rng.random_range(0.0..4.0)).collect();
+    let (eps, lambda) = (0.1, 0.7);
+    let eta = solve_eta(&q, &c, n, eps, 0.1, lambda, 50);
+    // η minimizes g(·, λ) on a fine log grid; λ is held.
+    let g = |e: f64| dual(&q, &c, n, e, lambda, eps, 2.0).0;
+    let best = (0..2000).map(|i| g(10f64.powf(-3.0 + 5.0 * i as f64 / 1999.0))).fold(f64::INFINITY, f64::min);
+    assert!(g(eta) <= best + 1e-6, "η = {eta}: g {} vs grid {best}", g(eta));
+    // The joint solution moves λ; the held one does not (solve_eta returns η only).
+    let (_, free_lambda) = solve_dual(&q, &c, n, eps, 2.0, (0.1, lambda), 50);
+    assert!((free_lambda - lambda).abs() > 1e-3);
+    // Hand-computed step: one state, Q = (1, 0), C = (2, 0), η = 1, λ = 0.5 → equal weights,
+    // E_q[C] = 1; with ĉ = 0.4 and rate 0.1, λ = 0.5 + 0.1·(1 − 0.4) = 0.56.
+    let stepped = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.5, 0.4, 0.1);
+    assert!((stepped - 0.56).abs() < 1e-7, "{stepped}");
+    // Below ĉ it falls, and it stays at the dual's floor rather than going negative.
+    let fallen = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.5, 3.0, 0.1);
+    assert!((fallen - 0.3).abs() < 1e-7, "{fallen}");
+    let floored = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.05, 3.0, 0.1);
+    assert_eq!(floored, 1e-6);
 }
 
 #[test]
@@ -367,6 +396,34 @@ fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
         loose.update(&data);
     }
     assert!(loose.lambda_raw < lambda0);
+    // VOCE's persistent λ: up against κ = 0, down to its floor against a generous budget.
+    let voce = |budget| {
+        let cfg = VoceConfig {
+            hidden: vec![16, 16],
+            batch_size: 16,
+            sample_action_num: 4,
+            cql_n_actions: 2,
+            m_steps: 1,
+            persistent_lambda: true,
+            lambda_lr: 0.05,
+            pessimistic_cost: true,
+            // The E-step reads the target critics: τ = 1 lets them carry the learned cost at once.
+            tau: 1.0,
+            critic_lr: 1e-2,
+            cost_scale: 10.0,
+            ..Default::default()
+        };
+        let mut v = Voce::new(&data, cfg, 0, budget);
+        let start = v.lambda;
+        for _ in 0..30 {
+            v.update(&data);
+        }
+        (start, v.lambda)
+    };
+    let (start, tight) = voce(budget);
+    assert!(tight > start, "VOCE λ {start} → {tight} at κ = 0");
+    let (_, generous) = voce(Budget::new(1e4, 0.99, 25));
+    assert_eq!(generous, 1e-6, "VOCE λ against a generous budget");
 }
 
 #[test]

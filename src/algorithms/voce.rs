@@ -14,6 +14,8 @@
 //!            over η, λ ∈ [1e-6, 1e5] (projected Newton with backtracking, warm-started: a
 //!            faithful substitute for SLSQP on this smooth 2-D problem);
 //!            q_ik = softmax_k((Q_ik − λ·C_ik)/η)
+//!            (`persistent_lambda`: η alone is solved, λ carried over and stepped by
+//!            λ += lr·(Σ_k q_ik C_ik averaged over i − ĉ) after the weights are taken)
 //!   M-step:  `m_steps` gradient steps on
 //!            J = mean_ik q_ik·[log N(a_ik; μ_θ(s_i), Σ_b(s_i)) + log N(a_ik; μ_b(s_i), Σ_θ(s_i))]
 //!            (decoupled mean/covariance; global gradient norm clipped to 0.01)
@@ -71,6 +73,12 @@ pub struct VoceConfig {
     /// Read the twin cost critics by the larger member in the cost backup and the E-step (the
     /// released code: the smaller, an optimism for a cost; results/offline-safe-pointgoal1-sac-10k.md).
     pub pessimistic_cost: bool,
+    /// λ as a multiplier carried across batches: η is solved per batch with λ held, then λ takes
+    /// one projected gradient step on the dual, λ ← λ + `lambda_lr`·(E_q[C] − ĉ) (the persistent
+    /// dual of Acme's constrained MPO). false: the released code's per-batch solution of both,
+    /// which swings with each batch's cost estimate (results/offline-safe-pointgoal1-sac-10k.md).
+    pub persistent_lambda: bool,
+    pub lambda_lr: f64,
     pub reward_scale: f32,
     pub cost_scale: f32,
     pub done_on_timeout: bool,
@@ -96,6 +104,8 @@ impl Default for VoceConfig {
             cost_regularizer: CostRegularizer::Released,
             cost_upper_bound_weight: 1.0,
             pessimistic_cost: false,
+            persistent_lambda: false,
+            lambda_lr: 1e-3,
             reward_scale: 1.0,
             cost_scale: 1.0,
             done_on_timeout: false,
@@ -226,12 +236,41 @@ pub const DUAL_BOUNDS: (f64, f64) = (1e-6, 1e5);
 
 /// Minimizes the dual over the box by projected Newton steps with backtracking.
 pub fn solve_dual(q: &[f32], c: &[f32], n: usize, eps: f64, c_hat: f64, start: (f64, f64), iters: usize) -> (f64, f64) {
+    minimize_dual(q, c, n, eps, c_hat, start, iters, false)
+}
+
+/// Minimizes the dual over η alone, λ held at `lambda` (the persistent multiplier's E-step).
+pub fn solve_eta(q: &[f32], c: &[f32], n: usize, eps: f64, eta: f64, lambda: f64, iters: usize) -> f64 {
+    // ĉ only shifts g by λ·ĉ here, so it does not move the minimizer.
+    minimize_dual(q, c, n, eps, 0.0, (eta, lambda), iters, true).0
+}
+
+/// One projected gradient step of the persistent λ: ∂g/∂λ = ĉ − E_q[C], so λ rises while the
+/// variational distribution's expected cost is above ĉ.
+pub fn lambda_step(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64, c_hat: f64, lr: f64) -> f64 {
+    let w = variational_weights(q, c, n, eta, lambda);
+    let k = (q.len() / n).max(1) as f64;
+    let expected: f64 = w.iter().zip(c).map(|(&wi, &ci)| wi as f64 * ci as f64).sum::<f64>() / k;
+    (lambda + lr * (expected - c_hat)).clamp(DUAL_BOUNDS.0, DUAL_BOUNDS.1)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn minimize_dual(
+    q: &[f32],
+    c: &[f32],
+    n: usize,
+    eps: f64,
+    c_hat: f64,
+    start: (f64, f64),
+    iters: usize,
+    hold_lambda: bool,
+) -> (f64, f64) {
     let (lo, hi) = DUAL_BOUNDS;
     let clamp = |v: f64| v.clamp(lo, hi);
     let mut x = [clamp(start.0), clamp(start.1)];
     for _ in 0..iters {
         let (g0, gr, [hee, hel, hll]) = dual(q, c, n, x[0], x[1], eps, c_hat);
-        let fixed = |i: usize| (x[i] <= lo && gr[i] > 0.0) || (x[i] >= hi && gr[i] < 0.0);
+        let fixed = |i: usize| (i == 1 && hold_lambda) || (x[i] <= lo && gr[i] > 0.0) || (x[i] >= hi && gr[i] < 0.0);
         let mut d = [0.0; 2];
         match (fixed(0), fixed(1)) {
             (false, false) => {
@@ -454,9 +493,20 @@ impl OfflineAlgorithm for Voce {
         let c_hat = self.budget.threshold * self.cfg.cost_scale as f64;
         // The E-step's mean cost estimate: λ leaves its floor only once this passes ĉ.
         let mean_c = c.iter().map(|&v| v as f64).sum::<f64>() / c.len().max(1) as f64;
-        let (eta, lambda) = solve_dual(&q, &c, n_e, self.cfg.dual_constraint, c_hat, (self.eta, self.lambda), 20);
+        let eps = self.cfg.dual_constraint;
+        let (eta, lambda) = if self.cfg.persistent_lambda {
+            let eta = solve_eta(&q, &c, n_e, eps, self.eta, self.lambda, 20);
+            (eta, self.lambda)
+        } else {
+            solve_dual(&q, &c, n_e, eps, c_hat, (self.eta, self.lambda), 20)
+        };
         self.eta = eta;
-        self.lambda = lambda;
+        // The weights use this batch's λ; the carried λ then steps for the next batch.
+        self.lambda = if self.cfg.persistent_lambda {
+            lambda_step(&q, &c, n_e, eta, lambda, c_hat, self.cfg.lambda_lr)
+        } else {
+            lambda
+        };
         let weights = tensor2(variational_weights(&q, &c, n_e, eta, lambda), bsz * n_e, 1, &device);
         let a_e = tensor2(values(a_e), bsz * n_e, ad, &device);
 
