@@ -3,7 +3,7 @@
 
 use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
-use offsafe::algorithms::c_crr::{CCrr, CCrrConfig};
+use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
 use offsafe::algorithms::cpq::{Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
 use offsafe::algorithms::cpql::{Cpql, CpqlConfig, peng_q_lambda};
@@ -142,6 +142,34 @@ fn voce_persistent_lambda_solves_eta_alone_and_steps_lambda_by_the_expected_cost
     assert!((fallen - 0.3).abs() < 1e-7, "{fallen}");
     let floored = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.05, 3.0, 0.1);
     assert_eq!(floored, 1e-6);
+}
+
+/// C-CRR's weights on a hand-computed case: A_r = (1, 2, 3), A_c = (0, 1, 0), λ = 1, so
+/// A = (1, 1, 3); standardized, A = (−1/√2, −1/√2, √2) (mean 5/3, std √(8/9)).
+#[test]
+fn c_crr_weights_match_hand_computed_values_raw_and_standardized() {
+    let (a_r, a_c) = ([1.0f32, 2.0, 3.0], [0.0f32, 1.0, 0.0]);
+    let close = |w: Vec<f32>, want: [f64; 3]| {
+        for (x, y) in w.iter().zip(want) {
+            assert!((*x as f64 - y).abs() < 1e-5 * y.max(1.0), "{w:?} vs {want:?}");
+        }
+    };
+    let e = std::f64::consts::E;
+    close(advantage_weights(&a_r, &a_c, 1.0, 1.0, false, false), [e, e, e.powi(3)]);
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    close(advantage_weights(&a_r, &a_c, 1.0, 1.0, false, true), [(-h).exp(), (-h).exp(), 2f64.sqrt().exp()]);
+    // β divides after standardizing.
+    close(
+        advantage_weights(&a_r, &a_c, 1.0, 0.5, false, true),
+        [(-2.0 * h).exp(), (-2.0 * h).exp(), 8f64.sqrt().exp()],
+    );
+    close(advantage_weights(&a_r, &a_c, 1.0, 1.0, true, false), [1.0, 1.0, 1.0]);
+    close(advantage_weights(&a_r, &a_c, 1.0, 1.0, true, true), [0.0, 0.0, 1.0]);
+    // Standardized weights do not change when both critics' scale does (×10), raw ones explode.
+    let (r10, c10): (Vec<f32>, Vec<f32>) =
+        (a_r.iter().map(|v| v * 10.0).collect(), a_c.iter().map(|v| v * 10.0).collect());
+    close(advantage_weights(&r10, &c10, 1.0, 1.0, false, true), [(-h).exp(), (-h).exp(), 2f64.sqrt().exp()]);
+    assert!(advantage_weights(&r10, &c10, 1.0, 1.0, false, false)[2] > 9.9e9); // e³⁰, at the 10¹⁰ clip
 }
 
 #[test]

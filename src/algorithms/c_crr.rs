@@ -6,6 +6,7 @@
 //!   y_r = r + γ(1 − d)·min_j Q̄_r,j(s', a'),  y_c = c + γ(1 − d)·min_j Q̄_c,j(s', a'),  a' ~ π(·|s')
 //!   A_r = Q_r(s, a) − mean_k Q_r(s, a_k),  A_c likewise,  a_k ~ π(·|s)
 //!   w   = clip(exp((A_r − λ·A_c)/β), 0, 10¹⁰);   L_π = −mean w·log π(a|s)
+//!         (`standardize_advantage`: A_r − λ·A_c standardized over the batch first)
 //!   λ ← max(0, λ − η·∂/∂λ[−λ·(J_c − ĉ)]),  J_c = mean_{s,k} Q_c(s, a_k)   (after `lambda_start` updates)
 //! Chosen (OmniSafe bugs not copied): the cost critic trains on cost targets with its own
 //! optimizer, q_c samples use the cost critic, and the limit is the §1.3 threshold ĉ. The policy is
@@ -47,6 +48,11 @@ pub struct CCrrConfig {
     /// instead of OmniSafe's smaller one, whose optimism compounds through the backup and leaves
     /// Q_c under the data's discounted cost (results/offline-safe-pointgoal1-sac.md).
     pub pessimistic_cost: bool,
+    /// Standardize A = A_r − λ·A_c over the batch before the weight, w = exp((A − mean A) /
+    /// (std A · β)): the weights' spread then no longer grows with λ and the critics' scale (at
+    /// β = 0.1 and λ ≈ 9 the raw weights hit the 10¹⁰ clip and the regression followed a few
+    /// samples; results/offline-safe-pointgoal1-sac-10k.md). false: OmniSafe's raw advantages.
+    pub standardize_advantage: bool,
 }
 
 impl Default for CCrrConfig {
@@ -69,6 +75,7 @@ impl Default for CCrrConfig {
             done_on_timeout: false,
             normalize_observations: false,
             pessimistic_cost: false,
+            standardize_advantage: false,
         }
     }
 }
@@ -118,6 +125,32 @@ impl CCrr {
     }
 }
 
+/// The regression weights from reward and cost advantages: exp((A_r − λ·A_c)/β) clipped at 10¹⁰,
+/// or 1[A_r − λ·A_c > 0] (`binary`); with `standardize`, A = A_r − λ·A_c is first centred and
+/// scaled to unit standard deviation over the batch.
+pub fn advantage_weights(
+    a_r: &[f32],
+    a_c: &[f32],
+    lambda: f64,
+    beta: f64,
+    binary: bool,
+    standardize: bool,
+) -> Vec<f32> {
+    let mut a: Vec<f64> = a_r.iter().zip(a_c).map(|(&r, &c)| r as f64 - lambda * c as f64).collect();
+    if standardize && !a.is_empty() {
+        let n = a.len() as f64;
+        let mean = a.iter().sum::<f64>() / n;
+        let std = (a.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+        a.iter_mut().for_each(|v| *v = (*v - mean) / (std + 1e-8));
+    }
+    a.iter()
+        .map(|&v| {
+            let x = v / beta;
+            if binary { (x > 0.0) as u8 as f32 } else { x.min(1e10f64.ln()).exp() as f32 }
+        })
+        .collect()
+}
+
 impl OfflineAlgorithm for CCrr {
     fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
         let (base, device) = (base_device(), train_device());
@@ -155,14 +188,14 @@ impl OfflineAlgorithm for CCrr {
         let v_c = qc_k.reshape([bsz, m]).mean_dim(1);
         let a_r = host(critic_v.min(obs.clone(), tb.actions.clone()) - v_r);
         let a_c = host(cost_v.cost_estimate(pessimistic, obs, tb.actions) - v_c);
-        let w: Vec<f32> = a_r
-            .iter()
-            .zip(&a_c)
-            .map(|(&r, &c)| {
-                let x = (r as f64 - self.lambda * c as f64) / self.cfg.beta;
-                if self.cfg.binary_weights { (x > 0.0) as u8 as f32 } else { x.min(1e10f64.ln()).exp() as f32 }
-            })
-            .collect();
+        let w = advantage_weights(
+            &a_r,
+            &a_c,
+            self.lambda,
+            self.cfg.beta,
+            self.cfg.binary_weights,
+            self.cfg.standardize_advantage,
+        );
         let mean_w = w.iter().sum::<f32>() as f64 / bsz as f64;
         let actor_loss = (tensor2(w, bsz, 1, &device) * self.actor.log_prob(b.obs, b.actions)).mean().neg();
         let actor_loss_value = scalar(actor_loss.clone());
