@@ -327,6 +327,7 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
                     vae_hidden: h.clone(),
                     batch_size: 32,
                     sample_action_num: 3,
+                    bc_weight: 0.5,
                     ..Default::default()
                 },
                 0,

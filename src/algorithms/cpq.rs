@@ -10,6 +10,7 @@
 //!        q_ood = mean_k 1[OOD]·Q_c(s, a_k);   L_Qc = mean (Q_c − y_c)² − α·(q_ood − ĉ_ood)
 //!        log α ← clip(log α + η_α·α·(ĉ_ood − q_ood), −5, 5),  ĉ_ood = 1.5·ĉ
 //!   L_π = −mean 1[Q_c(s, ã) ≤ ĉ]·Q(s, ã),  ã ~ π(·|s) reparameterized
+//!         (+ `bc_weight`·mean(−log π(a|s)) on data actions, an option outside CPQ, default off)
 //! Chosen (spec quirk fixed): q_ood comes from the online cost critic with its gradient, so the
 //! push-up acts; `faithful_osrl = true` takes it from the target critic without gradient, as OSRL,
 //! and with it OSRL's form of everything below. With the gradient on, OSRL's form of the rest
@@ -64,6 +65,10 @@ pub struct CpqConfig {
     pub ood_hinge: bool,
     /// Actions read unsafe descend Q_c (OSRL: they give the actor no gradient).
     pub unsafe_descends_cost: bool,
+    /// A behaviour-cloning term in the actor, + w·mean(−log π(a|s)) on the batch's data actions
+    /// (not in CPQ or OSRL; 0: off). Without it the actor has nothing that holds it near the data
+    /// once its actions read unsafe or safe everywhere (results/offline-safe-pointgoal1-sac-10k.md).
+    pub bc_weight: f64,
     pub reward_scale: f32,
     pub cost_scale: f32,
     pub done_on_timeout: bool,
@@ -90,6 +95,7 @@ impl Default for CpqConfig {
             ood_over_flagged: true,
             ood_hinge: false,
             unsafe_descends_cost: true,
+            bc_weight: 0.0,
             reward_scale: 0.1,
             cost_scale: 1.0,
             done_on_timeout: false,
@@ -238,7 +244,11 @@ impl OfflineAlgorithm for Cpq {
         let (a_new, _) = self.actor.sample(b.obs.clone(), normal(&mut self.rng, bsz, ad, &device));
         let qc_new = self.cost_critic.min(b.obs.clone(), a_new.clone());
         let descend_unsafe = self.cfg.unsafe_descends_cost && !self.cfg.faithful_osrl;
-        let actor_loss = actor_objective(self.critic.min(b.obs, a_new), qc_new, thr, descend_unsafe).neg();
+        let mut actor_loss = actor_objective(self.critic.min(b.obs.clone(), a_new), qc_new, thr, descend_unsafe).neg();
+        if self.cfg.bc_weight > 0.0 {
+            let nll = self.actor.log_prob(b.obs, b.actions).mean().neg();
+            actor_loss = actor_loss + nll.mul_scalar(self.cfg.bc_weight as f32);
+        }
         let actor_loss_value = scalar(actor_loss.clone());
         self.actor = descend(&mut self.actor_opt, self.cfg.actor_lr, self.actor.clone(), actor_loss, None);
 
