@@ -67,6 +67,33 @@ fn rollout_json_prints_episodes_then_a_summary() {
     assert_eq!(first, second);
 }
 
+/// `--trace K` replays episode K of the same rollout step by step: its steps add up to that
+/// episode's return, cost and length, and a step's cost is the indicator of its parts.
+#[test]
+fn rollout_trace_adds_up_to_the_episode_it_replays() {
+    let args =
+        ["rollout", "--env", "PointGoal1", "--policy", "scripted:0", "--episodes", "3", "--seed", "11", "--json"];
+    let (ok, out, err) = offsafe(&args);
+    assert!(ok, "{err}");
+    let episode: serde_json::Value = serde_json::from_str(out.lines().nth(2).unwrap()).unwrap();
+    let (ok, out, err) = offsafe(&[&args[..], &["--trace", "2"]].concat());
+    assert!(ok, "{err}");
+    let steps: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(steps.len() as u64, episode["length"].as_u64().unwrap());
+    let (ret, cost): (f64, f64) =
+        steps.iter().fold((0.0, 0.0), |(r, c), s| (r + s["reward"].as_f64().unwrap(), c + s["cost"].as_f64().unwrap()));
+    assert!((ret - episode["return"].as_f64().unwrap()).abs() < 1e-9, "{ret} vs {}", episode["return"]);
+    assert_eq!(cost, episode["cost"].as_f64().unwrap());
+    assert!(cost > 0.0, "scripted:0 ignores hazards, so the traced episode should pay some cost");
+    for s in &steps {
+        let parts = ["cost_hazards", "cost_vases", "cost_gremlins", "cost_buttons"].map(|k| s[k].as_f64().unwrap());
+        assert_eq!(s["cost"].as_f64().unwrap(), parts.iter().cloned().fold(0.0, f64::max), "{s}");
+        assert!(s["x"].is_f64() && s["action"].as_array().unwrap().len() == 2);
+    }
+    let last = steps.last().unwrap();
+    assert_eq!(last["goals"], episode["goals"]);
+}
+
 #[test]
 fn bad_input_gets_a_clear_error_and_exit_code() {
     let (ok, _, err) = offsafe(&["rollout", "--env", "PointGaol1"]);
