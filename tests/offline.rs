@@ -599,3 +599,34 @@ fn cpq_ood_push_up_and_actor_objective_match_hand_computed_values_and_gradients(
         assert_eq!(dqc, want_dqc.to_vec(), "descend {descend}: ∂/∂Q_c");
     }
 }
+
+/// Every shipped hyperparameter file in `datasets/configs/` parses into its algorithm's config
+/// (unknown keys are rejected), and the ones that name an option set it.
+#[test]
+fn every_shipped_algorithm_config_parses() {
+    use offsafe::algorithms::read_config;
+    let mut n = 0;
+    for entry in std::fs::read_dir("datasets/configs").unwrap() {
+        let p = entry.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        let path = Some(p.as_path());
+        let parsed: Result<(), String> = match name.split_once("-budget").map_or(name.as_str(), |(a, _)| a) {
+            n if n.starts_with("bcq-lag") => read_config::<BcqLagConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("c-crr") => read_config::<CCrrConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("coptidice") => {
+                read_config::<CoptiDiceConfig>(path).map(|_| ()).map_err(|e| e.to_string())
+            }
+            n if n.starts_with("cpql") => read_config::<CpqlConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("cpq") => read_config::<CpqConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("cql") => read_config::<CqlConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("voce") => read_config::<VoceConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            other => Err(format!("no algorithm for config `{other}`")),
+        };
+        parsed.unwrap_or_else(|e| panic!("{name}: {e}"));
+        n += 1;
+    }
+    assert!(n >= 12, "{n} configs");
+    let voce: VoceConfig =
+        read_config(Some(std::path::Path::new("datasets/configs/voce-persistent-budget.toml"))).unwrap();
+    assert!(voce.persistent_lambda && voce.pessimistic_cost);
+}
