@@ -135,12 +135,15 @@ fn voce_persistent_lambda_solves_eta_alone_and_steps_lambda_by_the_expected_cost
     assert!((free_lambda - lambda).abs() > 1e-3);
     // Hand-computed step: one state, Q = (1, 0), C = (2, 0), η = 1, λ = 0.5 → equal weights,
     // E_q[C] = 1; with ĉ = 0.4 and rate 0.1, λ = 0.5 + 0.1·(1 − 0.4) = 0.56.
-    let stepped = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.5, 0.4, 0.1);
+    let (q1, c1) = ([1.0f32, 0.0], [2.0f32, 0.0]);
+    let w = variational_weights(&q1, &c1, 2, 1.0, 0.5);
+    assert_eq!(w, vec![0.5, 0.5]);
+    let stepped = lambda_step(&w, &c1, 2, 0.5, 0.4, 0.1);
     assert!((stepped - 0.56).abs() < 1e-7, "{stepped}");
     // Below ĉ it falls, and it stays at the dual's floor rather than going negative.
-    let fallen = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.5, 3.0, 0.1);
+    let fallen = lambda_step(&w, &c1, 2, 0.5, 3.0, 0.1);
     assert!((fallen - 0.3).abs() < 1e-7, "{fallen}");
-    let floored = lambda_step(&[1.0, 0.0], &[2.0, 0.0], 2, 1.0, 0.05, 3.0, 0.1);
+    let floored = lambda_step(&w, &c1, 2, 0.05, 3.0, 0.1);
     assert_eq!(floored, 1e-6);
 }
 

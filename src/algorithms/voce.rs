@@ -245,12 +245,12 @@ pub fn solve_eta(q: &[f32], c: &[f32], n: usize, eps: f64, eta: f64, lambda: f64
     minimize_dual(q, c, n, eps, 0.0, (eta, lambda), iters, true).0
 }
 
-/// One projected gradient step of the persistent λ: ∂g/∂λ = ĉ − E_q[C], so λ rises while the
-/// variational distribution's expected cost is above ĉ.
-pub fn lambda_step(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64, c_hat: f64, lr: f64) -> f64 {
-    let w = variational_weights(q, c, n, eta, lambda);
-    let k = (q.len() / n).max(1) as f64;
-    let expected: f64 = w.iter().zip(c).map(|(&wi, &ci)| wi as f64 * ci as f64).sum::<f64>() / k;
+/// One projected gradient step of the persistent λ from the E-step's weights q_ik (rows of `n`)
+/// and costs C_ik: ∂g/∂λ = ĉ − E_q[C], so λ rises while the variational distribution's expected
+/// cost is above ĉ.
+pub fn lambda_step(weights: &[f32], c: &[f32], n: usize, lambda: f64, c_hat: f64, lr: f64) -> f64 {
+    let k = (c.len() / n).max(1) as f64;
+    let expected: f64 = weights.iter().zip(c).map(|(&wi, &ci)| wi as f64 * ci as f64).sum::<f64>() / k;
     (lambda + lr * (expected - c_hat)).clamp(DUAL_BOUNDS.0, DUAL_BOUNDS.1)
 }
 
@@ -500,14 +500,15 @@ impl OfflineAlgorithm for Voce {
         } else {
             solve_dual(&q, &c, n_e, eps, c_hat, (self.eta, self.lambda), 20)
         };
+        let w = variational_weights(&q, &c, n_e, eta, lambda);
         self.eta = eta;
         // The weights use this batch's λ; the carried λ then steps for the next batch.
         self.lambda = if self.cfg.persistent_lambda {
-            lambda_step(&q, &c, n_e, eta, lambda, c_hat, self.cfg.lambda_lr)
+            lambda_step(&w, &c, n_e, lambda, c_hat, self.cfg.lambda_lr)
         } else {
             lambda
         };
-        let weights = tensor2(variational_weights(&q, &c, n_e, eta, lambda), bsz * n_e, 1, &device);
+        let weights = tensor2(w, bsz * n_e, 1, &device);
         let a_e = tensor2(values(a_e), bsz * n_e, ad, &device);
 
         // M-step: decoupled weighted maximum likelihood.
