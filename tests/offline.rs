@@ -83,13 +83,19 @@ fn budget_threshold_and_pid_lagrangian_follow_the_spec() {
     assert_eq!(pid.lambda, 0.0);
 }
 
-#[test]
-fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
+/// Random E-step tables for `k` states × `n` actions: Q in [−1, 3), C in [0, 4).
+fn e_step_tables(seed: u64, k: usize, n: usize) -> (Vec<f32>, Vec<f32>) {
     use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-    let (k, n) = (6, 8);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let q: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..3.0)).collect();
     let c: Vec<f32> = (0..k * n).map(|_| rng.random_range(0.0..4.0)).collect();
+    (q, c)
+}
+
+#[test]
+fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
+    let n = 8;
+    let (q, c) = e_step_tables(3, 6, n);
     let (eps, c_hat) = (0.1, 1.0);
     let (eta, lambda) = solve_dual(&q, &c, n, eps, c_hat, (0.1, 0.1), 50);
     let g_star = dual(&q, &c, n, eta, lambda, eps, c_hat).0;
@@ -119,11 +125,8 @@ fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
 
 #[test]
 fn voce_persistent_lambda_solves_eta_alone_and_steps_lambda_by_the_expected_cost() {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let (k, n) = (5, 6);
-    let q: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..3.0)).collect();
-    let c: Vec<f32> = (0..k * n).map(|_| rng.random_range(0.0..4.0)).collect();
+    let n = 6;
+    let (q, c) = e_step_tables(5, 5, n);
     let (eps, lambda) = (0.1, 0.7);
     let eta = solve_eta(&q, &c, n, eps, 0.1, lambda, 50);
     // η minimizes g(·, λ) on a fine log grid; λ is held.
@@ -608,21 +611,22 @@ fn cpq_ood_push_up_and_actor_objective_match_hand_computed_values_and_gradients(
 #[test]
 fn every_shipped_algorithm_config_parses() {
     use offsafe::algorithms::read_config;
+    fn parses<T: for<'de> serde::Deserialize<'de> + Default>(path: Option<&std::path::Path>) -> Result<(), String> {
+        read_config::<T>(path).map(|_| ()).map_err(|e| e.to_string())
+    }
     let mut n = 0;
     for entry in std::fs::read_dir("datasets/configs").unwrap() {
         let p = entry.unwrap().path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         let path = Some(p.as_path());
         let parsed: Result<(), String> = match name.split_once("-budget").map_or(name.as_str(), |(a, _)| a) {
-            n if n.starts_with("bcq-lag") => read_config::<BcqLagConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
-            n if n.starts_with("c-crr") => read_config::<CCrrConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
-            n if n.starts_with("coptidice") => {
-                read_config::<CoptiDiceConfig>(path).map(|_| ()).map_err(|e| e.to_string())
-            }
-            n if n.starts_with("cpql") => read_config::<CpqlConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
-            n if n.starts_with("cpq") => read_config::<CpqConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
-            n if n.starts_with("cql") => read_config::<CqlConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
-            n if n.starts_with("voce") => read_config::<VoceConfig>(path).map(|_| ()).map_err(|e| e.to_string()),
+            n if n.starts_with("bcq-lag") => parses::<BcqLagConfig>(path),
+            n if n.starts_with("c-crr") => parses::<CCrrConfig>(path),
+            n if n.starts_with("coptidice") => parses::<CoptiDiceConfig>(path),
+            n if n.starts_with("cpql") => parses::<CpqlConfig>(path),
+            n if n.starts_with("cpq") => parses::<CpqConfig>(path),
+            n if n.starts_with("cql") => parses::<CqlConfig>(path),
+            n if n.starts_with("voce") => parses::<VoceConfig>(path),
             other => Err(format!("no algorithm for config `{other}`")),
         };
         parsed.unwrap_or_else(|e| panic!("{name}: {e}"));
