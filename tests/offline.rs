@@ -619,7 +619,7 @@ fn every_shipped_algorithm_config_parses() {
         let p = entry.unwrap().path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         let path = Some(p.as_path());
-        let parsed: Result<(), String> = match name.split_once("-budget").map_or(name.as_str(), |(a, _)| a) {
+        let parsed: Result<(), String> = match name.as_str() {
             n if n.starts_with("bcq-lag") => parses::<BcqLagConfig>(path),
             n if n.starts_with("c-crr") => parses::<CCrrConfig>(path),
             n if n.starts_with("coptidice") => parses::<CoptiDiceConfig>(path),
