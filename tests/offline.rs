@@ -12,7 +12,7 @@ use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{
-    Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta, variational_weights,
+    CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta, variational_weights,
 };
 use offsafe::datasets::Flat;
 use offsafe::nn::{base_device, tensor2, train_device, values};
@@ -459,6 +459,46 @@ fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
     assert!(tight > start, "VOCE λ {start} → {tight} at κ = 0");
     let (_, generous) = voce(Budget::new(1e4, 0.99, 25));
     assert_eq!(generous, 1e-6, "VOCE λ against a generous budget");
+}
+
+#[test]
+fn voce_tuned_upper_bound_weight_follows_its_gap_target() {
+    // The tuned cost regularizer's weight α_c (from 1) grows while the data's Q_c exceeds the
+    // sampled actions' log-sum-exp by more than the target, and decays while it does not; the
+    // fixed variant keeps its weight.
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let run = |regularizer, target| {
+        let cfg = VoceConfig {
+            hidden: vec![16, 16],
+            batch_size: 16,
+            sample_action_num: 4,
+            cql_n_actions: 2,
+            m_steps: 1,
+            cost_regularizer: regularizer,
+            cost_upper_bound_weight: 0.3,
+            target_action_gap: target,
+            ..Default::default()
+        };
+        let mut v = Voce::new(&data, cfg, 0, Budget::new(40.0, 0.99, 25));
+        let mut gaps = Vec::new();
+        for _ in 0..40 {
+            let log = v.update(&data);
+            gaps.push(log.iter().find(|(k, _)| *k == "cost_gap").expect("cost_gap logged").1);
+            let w = log.iter().find(|(k, _)| *k == "cost_reg_weight").expect("weight logged").1;
+            assert!(w.is_finite() && w >= 0.0, "weight {w}");
+        }
+        (v.cost_regularizer_weight(), gaps)
+    };
+    // Targets far below and far above every gap the run reaches (the gaps are checked).
+    let (up, gaps_up) = run(CostRegularizer::UpperBoundTuned, -1e3);
+    assert!(gaps_up.iter().all(|g| *g > -1e3), "gaps {gaps_up:?}");
+    assert!(up > 1.0, "α_c {up} with every gap above the target");
+    let (down, gaps_down) = run(CostRegularizer::UpperBoundTuned, 1e3);
+    assert!(gaps_down.iter().all(|g| *g < 1e3), "gaps {gaps_down:?}");
+    assert!(down < 1.0, "α_c {down} with every gap below the target");
+    let (fixed, _) = run(CostRegularizer::UpperBound, 1e3);
+    assert_eq!(fixed, 0.3);
 }
 
 #[test]

@@ -7,8 +7,9 @@
 //!   critics: y = r + γ(1 − d)·min Q̄(s', a'), a' ~ π(s');  L = Σ_j MSE + α_r·(Γ_j − gap)
 //!            with Γ_j CQL's log-sum-exp gap (α_r dual-tuned to the gap, as CQL-Lagrange);
 //!            cost: y_c = c + γ(1 − d)·min Q̄_c(s', a') (max with `pessimistic_cost`); the released regularizer by default
-//!            (`cost_regularizer = "released"`), or a sign-consistent upper bound (`"upper_bound"`:
-//!            push Q_c up on sampled actions and down on data, fixed weight)
+//!            (`cost_regularizer = "released"`), or a sign-consistent upper bound (push Q_c up on
+//!            sampled actions and down on data: `"upper_bound"` at a fixed weight,
+//!            `"upper_bound_tuned"` with its weight dual-tuned as the reward side's, spec §4.7)
 //!   E-step:  Q_ik = min Q̄(s_i, a_ik), C_ik = min Q̄_c(s_i, a_ik) (max, pessimistic);  minimize the convex dual
 //!            g(η, λ) = η·ε + λ·ĉ + 1/K Σ_i [m_i + η·log 1/N Σ_k exp((Q_ik − λ·C_ik − m_i)/η)]
 //!            over η, λ ∈ [1e-6, 1e5] (projected Newton with backtracking, warm-started: a
@@ -45,7 +46,13 @@ use crate::nn::{
 #[serde(rename_all = "snake_case")]
 pub enum CostRegularizer {
     Released,
+    /// Sign-consistent, at the fixed weight `cost_upper_bound_weight`.
     UpperBound,
+    /// Sign-consistent, its weight α_c dual-tuned against `target_action_gap` like the reward
+    /// side's (spec §4.7: "with the same dual tuning"): α_c grows while the data's Q_c exceeds
+    /// the sampled actions' log-sum-exp by more than the target, and decays to 0 otherwise, so
+    /// the term only acts where sampled actions read cheaper than the data.
+    UpperBoundTuned,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -420,6 +427,9 @@ impl Voce {
                 (true, CostRegularizer::UpperBound) => {
                     ((q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(), upper_weight, 0.0)
                 }
+                (true, CostRegularizer::UpperBoundTuned) => {
+                    ((q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(), alpha, gap_target)
+                }
             };
             let td = mse(q, y.clone());
             let host = (scalar(td.clone()), scalar(gap.clone()));
@@ -429,7 +439,7 @@ impl Voce {
         let (critic, parts) = opt.step(self.cfg.critic_lr, critic, None, member_loss);
         let td_sum: f64 = parts.iter().map(|p| p.0).sum();
         let gaps: Vec<f64> = parts.iter().map(|p| p.1).collect();
-        let dual_tuned = !opt_is_cost || self.cfg.cost_regularizer == CostRegularizer::Released;
+        let dual_tuned = !opt_is_cost || self.cfg.cost_regularizer != CostRegularizer::UpperBound;
         if dual_tuned {
             let g: f64 = gaps.iter().map(|d| -0.5 * alpha * (d - gap_target)).sum();
             if opt_is_cost {
@@ -439,6 +449,16 @@ impl Voce {
             }
         }
         (td_sum, gaps.iter().sum::<f64>() / gaps.len() as f64, critic)
+    }
+}
+
+impl Voce {
+    /// The weight the cost regularizer is applied with: fixed for `upper_bound`, α_c otherwise.
+    pub fn cost_regularizer_weight(&self) -> f64 {
+        match self.cfg.cost_regularizer {
+            CostRegularizer::UpperBound => self.cfg.cost_upper_bound_weight,
+            _ => self.log_alpha_c.exp().clamp(0.0, 1e6),
+        }
     }
 }
 
@@ -542,6 +562,7 @@ impl OfflineAlgorithm for Voce {
             ("eta", eta),
             ("qc", mean_c),
             ("lambda", lambda),
+            ("cost_reg_weight", self.cost_regularizer_weight()),
         ]
     }
 
