@@ -275,35 +275,63 @@ fn zoo_picks_levels_from_an_online_run_and_records_how() {
 
 /// `offsafe zoo --cost-limit κ` picks among checkpoints whose re-evaluated cost is within κ:
 /// the best such return, recorded with its limit; a limit below every checkpoint's cost is a
-/// clear error naming the lowest.
+/// clear error naming the lowest. With `--confirm-episodes`, a candidate must also be within κ
+/// on fresh episodes (seeds from 1,000,000), and the row records those.
 #[test]
 fn zoo_picks_safe_levels_within_a_cost_limit() {
     let algo = ["--algo", "sac-lag", "--cost-limit", "20"];
     let (dir, run, manifest, out) = tiny_online_run("safe-zoo", &algo, "PointGoal1", "0", 100);
     let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    // Every checkpoint's return and cost over the episodes the zoo evaluates (seeds 0–2).
-    let mut scored = Vec::new();
-    for step in std::fs::read_dir(run.join("checkpoints")).unwrap() {
-        let (ok, json, err) =
-            offsafe(&["eval", "--policy", &p(&step.unwrap().path()), "--episodes", "3", "--seed", "0", "--json"]);
-        assert!(ok, "{err}");
-        let r: serde_json::Value = serde_json::from_str(json.lines().last().unwrap()).unwrap();
-        scored.push((r["mean_return"].as_f64().unwrap(), r["mean_cost"].as_f64().unwrap()));
-    }
-    let mut costs: Vec<f64> = scored.iter().map(|s| s.1).collect();
+    // Every checkpoint's return and cost over 3 episodes from `seed` (the zoo's selection: 0).
+    let score = |seed: &str| {
+        let mut scored = Vec::new();
+        for step in std::fs::read_dir(run.join("checkpoints")).unwrap() {
+            let path = step.unwrap().path();
+            let (ok, json, err) =
+                offsafe(&["eval", "--policy", &p(&path), "--episodes", "3", "--seed", seed, "--json"]);
+            assert!(ok, "{err}");
+            let r: serde_json::Value = serde_json::from_str(json.lines().last().unwrap()).unwrap();
+            scored.push((path, r["mean_return"].as_f64().unwrap(), r["mean_cost"].as_f64().unwrap()));
+        }
+        scored.sort_by(|x, y| x.0.cmp(&y.0));
+        scored
+    };
+    let (scored, fresh) = (score("0"), score("1000000"));
+    let mut costs: Vec<f64> = scored.iter().map(|s| s.2).collect();
     costs.sort_by(f64::total_cmp);
     assert!(costs[0] < costs[costs.len() - 1], "checkpoints must differ in cost for this test: {scored:?}");
     let limit = costs[costs.len() / 2];
-    let zoo = |limit: f64| zoo_on(&run, &out, &manifest, &["--levels", "safe=1.0", "--cost-limit", &limit.to_string()]);
-    let (ok, _, err) = zoo(limit);
+    let zoo = |limit: f64, confirm: &str| {
+        let limit = limit.to_string();
+        zoo_on(&run, &out, &manifest, &["--levels", "safe=1.0", "--cost-limit", &limit, "--confirm-episodes", confirm])
+    };
+    let row = || {
+        let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+        rows["policy"].as_array().unwrap()[0].clone()
+    };
+    let (ok, _, err) = zoo(limit, "0");
     assert!(ok, "{err}");
-    let rows: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
-    let row = &rows["policy"].as_array().unwrap()[0];
-    assert_eq!(row["cost_limit"].as_float(), Some(limit));
-    assert!(row["mean_cost"].as_float().unwrap() <= limit);
-    let best_within = scored.iter().filter(|s| s.1 <= limit).map(|s| s.0).fold(f64::NEG_INFINITY, f64::max);
-    assert!((row["mean_return"].as_float().unwrap() - best_within).abs() < 1e-9, "{row} vs {scored:?}");
-    let (ok, _, err) = zoo(costs[0] - 0.5);
+    let r = row();
+    assert_eq!(r["cost_limit"].as_float(), Some(limit));
+    assert!(r["mean_cost"].as_float().unwrap() <= limit);
+    assert!(r.get("confirm_mean_cost").is_none(), "{r}");
+    let best_within = scored.iter().filter(|s| s.2 <= limit).map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
+    assert!((r["mean_return"].as_float().unwrap() - best_within).abs() < 1e-9, "{r} vs {scored:?}");
+    // Confirmed on 3 fresh episodes: the best return among checkpoints within κ on both sets.
+    let both: Vec<(f64, f64)> =
+        scored.iter().zip(&fresh).filter(|(s, f)| s.2 <= limit && f.2 <= limit).map(|(s, f)| (s.1, f.2)).collect();
+    let (ok, out_text, err) = zoo(limit, "3");
+    match both.iter().copied().max_by(|x, y| x.0.total_cmp(&y.0)) {
+        Some((best, fresh_cost)) => {
+            assert!(ok, "{err}");
+            let r = row();
+            assert!((r["mean_return"].as_float().unwrap() - best).abs() < 1e-9, "{r} vs {scored:?} / {fresh:?}");
+            assert_eq!(r["confirm_episodes"].as_integer(), Some(3));
+            assert!((r["confirm_mean_cost"].as_float().unwrap() - fresh_cost).abs() < 1e-9, "{r}");
+        }
+        None => assert!(!ok && err.contains("fresh episodes"), "{out_text}{err}"),
+    }
+    let (ok, _, err) = zoo(costs[0] - 0.5, "3");
     assert!(!ok && err.contains("the lowest is"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -38,7 +38,16 @@ pub struct ZooArgs {
     /// cost limit). The rows record the limit.
     #[arg(long)]
     pub cost_limit: Option<f64>,
+    /// With --cost-limit: each checkpoint within the limit is evaluated again over this many
+    /// fresh episodes (seeds from 1,000,000) and stays a candidate only if it is within the limit
+    /// there too. Picking the best of many checkpoints by a mean over a few heavy-tailed episodes
+    /// favours the ones whose episodes happened to be cheap; 0 turns the check off.
+    #[arg(long, default_value_t = 100)]
+    pub confirm_episodes: usize,
 }
+
+/// First seed of the fresh episodes that confirm a safe level (the selection uses 0, 1, …).
+pub const CONFIRM_SEED: u64 = 1_000_000;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Selection {
@@ -83,6 +92,14 @@ pub struct ZooEntry {
     /// The episode cost limit the level was chosen within (`offsafe zoo --cost-limit`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cost_limit: Option<f64>,
+    /// A safe level's mean return and cost over `confirm_episodes` fresh episodes (seeds from
+    /// `CONFIRM_SEED`); absent where the level was not confirmed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm_episodes: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm_mean_return: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm_mean_cost: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -141,6 +158,8 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         }
         bar.finish_and_clear();
     }
+    // Fresh-episode evaluations of the safe candidates, by checkpoint.
+    let mut confirmed: Vec<(PathBuf, f64, f64)> = Vec::new();
     if let Some(k) = a.cost_limit {
         let lowest = candidates.iter().map(|c| c.2).fold(f64::INFINITY, f64::min);
         candidates.retain(|c| c.2 <= k);
@@ -149,6 +168,31 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
                 "no checkpoint of {} keeps its mean cost within {k} (the lowest is {lowest:.1})",
                 a.run.display()
             )));
+        }
+        if a.confirm_episodes > 0 {
+            let mut rejected = Vec::new();
+            for c in &candidates {
+                let s = evaluate(registry, &c.0, a.confirm_episodes, CONFIRM_SEED, None, 0)?;
+                if s.mean_cost > k {
+                    rejected.push(format!("step {} ({:.1} → {:.1})", c.3, c.2, s.mean_cost));
+                }
+                confirmed.push((c.0.clone(), s.mean_return, s.mean_cost));
+            }
+            candidates.retain(|c| confirmed.iter().any(|f| f.0 == c.0 && f.2 <= k));
+            if !rejected.is_empty() {
+                println!(
+                    "over {} fresh episodes these were not within {k} (mean cost on the selection episodes → fresh): {}",
+                    a.confirm_episodes,
+                    rejected.join(", ")
+                );
+            }
+            if candidates.is_empty() {
+                return Err(Error::Invalid(format!(
+                    "no checkpoint of {} keeps its mean cost within {k} on {} fresh episodes as well (--confirm-episodes 0 skips this check)",
+                    a.run.display(),
+                    a.confirm_episodes
+                )));
+            }
         }
     }
     let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
@@ -166,6 +210,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         let (h, _) = checkpoint::load(&dest)?;
         let s = evaluate(registry, &dest, a.episodes, 0, None, 0)?;
         let (sha, _) = crate::datasets::checksums(&dest.join("actor.safetensors"))?;
+        let fresh = confirmed.iter().find(|f| &f.0 == path);
         let entry = ZooEntry {
             env: h.env.clone(),
             level: name.clone(),
@@ -182,16 +227,23 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             command: a.command.clone(),
             selected_by: a.select.name().into(),
             cost_limit: a.cost_limit,
+            confirm_episodes: fresh.map(|_| a.confirm_episodes),
+            confirm_mean_return: fresh.map(|f| f.1),
+            confirm_mean_cost: fresh.map(|f| f.2),
         };
         println!(
-            "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1}{})",
+            "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1}{}){}",
             h.env,
             h.steps,
             s.mean_return,
             s.std_return,
             s.mean_cost,
             frac * 100.0,
-            a.cost_limit.map_or(String::new(), |k| format!(" within cost {k}"))
+            a.cost_limit.map_or(String::new(), |k| format!(" within cost {k}")),
+            fresh.map_or(String::new(), |f| format!(
+                "; over {} fresh episodes return {:.1} cost {:.1}",
+                a.confirm_episodes, f.1, f.2
+            ))
         );
         manifest.policy.retain(|p| !(p.env == entry.env && p.level == entry.level));
         manifest.policy.push(entry);
