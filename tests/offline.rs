@@ -388,6 +388,18 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
     }
 }
 
+/// VOCE small enough for the tiny dataset's multiplier tests.
+fn tiny_voce() -> VoceConfig {
+    VoceConfig {
+        hidden: vec![16, 16],
+        batch_size: 16,
+        sample_action_num: 4,
+        cql_n_actions: 2,
+        m_steps: 1,
+        ..Default::default()
+    }
+}
+
 #[test]
 fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
     let flat = tiny();
@@ -434,11 +446,6 @@ fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
     // VOCE's persistent λ: up against κ = 0, down to its floor against a generous budget.
     let voce = |budget| {
         let cfg = VoceConfig {
-            hidden: vec![16, 16],
-            batch_size: 16,
-            sample_action_num: 4,
-            cql_n_actions: 2,
-            m_steps: 1,
             persistent_lambda: true,
             lambda_lr: 0.05,
             pessimistic_cost: true,
@@ -446,7 +453,7 @@ fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
             tau: 1.0,
             critic_lr: 1e-2,
             cost_scale: 10.0,
-            ..Default::default()
+            ..tiny_voce()
         };
         let mut v = Voce::new(&data, cfg, 0, budget);
         let start = v.lambda;
@@ -470,15 +477,10 @@ fn voce_tuned_upper_bound_weight_follows_its_gap_target() {
     let data = OfflineData::new(&flat, true);
     let run = |regularizer, target| {
         let cfg = VoceConfig {
-            hidden: vec![16, 16],
-            batch_size: 16,
-            sample_action_num: 4,
-            cql_n_actions: 2,
-            m_steps: 1,
             cost_regularizer: regularizer,
             cost_upper_bound_weight: 0.3,
             target_action_gap: target,
-            ..Default::default()
+            ..tiny_voce()
         };
         let mut v = Voce::new(&data, cfg, 0, Budget::new(40.0, 0.99, 25));
         let mut gaps = Vec::new();
