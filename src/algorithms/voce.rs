@@ -405,41 +405,37 @@ impl Voce {
     ) -> (f64, f64, QEnsemble) {
         let (bsz, n, ad) = (obs.dims()[0], self.cfg.cql_n_actions.max(1), self.actor.action_dim);
         let gap_target = self.cfg.target_action_gap;
-        let alpha = if opt_is_cost { self.log_alpha_c } else { self.log_alpha_r }.exp().clamp(0.0, 1e6);
+        let regularizer = self.cfg.cost_regularizer;
+        // The conservative term's weight (α, or the fixed upper-bound weight) and its gap target.
+        let alpha = if opt_is_cost { self.cost_regularizer_weight() } else { self.log_alpha_r.exp().clamp(0.0, 1e6) };
+        let dual_tuned = !opt_is_cost || regularizer != CostRegularizer::UpperBound;
+        let offset = if dual_tuned { gap_target } else { 0.0 };
         let data_rows = Tensor::cat(vec![obs.clone(), act.clone()], 1);
-        let (regularizer, upper_weight) = (self.cfg.cost_regularizer, self.cfg.cost_upper_bound_weight);
         // Each member's loss is its own (TD + weighted gap): the members update side by side.
         let member_loss = |net: &Mlp| {
             let q = net.forward(data_rows.clone());
             let q_all = net.forward(x.clone());
             let part = |k: usize| q_all.clone().narrow(0, k * bsz * n, bsz * n).reshape([bsz, n]);
             let (lp_n, lp_c) = (logp_next.clone().reshape([bsz, n]), logp_cur.clone().reshape([bsz, n]));
-            let (gap, weight, offset) = match (opt_is_cost, regularizer) {
-                (false, _) => {
-                    ((cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
-                }
+            let gap = match (opt_is_cost, regularizer) {
+                (false, _) => (cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(),
                 // As released: uniform actions enter with a flipped sign.
                 (true, CostRegularizer::Released) => {
-                    let flipped = part(0).neg();
-                    ((cql_logsumexp(flipped, part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean(), alpha, gap_target)
+                    (cql_logsumexp(part(0).neg(), part(1), part(2), lp_n, lp_c, ad) - q.clone()).mean()
                 }
-                // Upper bound: data down, sampled actions up.
-                (true, CostRegularizer::UpperBound) => {
-                    ((q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(), upper_weight, 0.0)
-                }
-                (true, CostRegularizer::UpperBoundTuned) => {
-                    ((q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean(), alpha, gap_target)
+                // Upper bound (fixed or tuned weight): data down, sampled actions up.
+                (true, CostRegularizer::UpperBound | CostRegularizer::UpperBoundTuned) => {
+                    (q.clone() - cql_logsumexp(part(0), part(1), part(2), lp_n, lp_c, ad)).mean()
                 }
             };
             let td = mse(q, y.clone());
             let host = (scalar(td.clone()), scalar(gap.clone()));
-            (td + (gap - offset as f32) * weight as f32, host)
+            (td + (gap - offset as f32) * alpha as f32, host)
         };
         let opt = if opt_is_cost { &mut self.cost_opt } else { &mut self.critic_opt };
         let (critic, parts) = opt.step(self.cfg.critic_lr, critic, None, member_loss);
         let td_sum: f64 = parts.iter().map(|p| p.0).sum();
         let gaps: Vec<f64> = parts.iter().map(|p| p.1).collect();
-        let dual_tuned = !opt_is_cost || self.cfg.cost_regularizer != CostRegularizer::UpperBound;
         if dual_tuned {
             let g: f64 = gaps.iter().map(|d| -0.5 * alpha * (d - gap_target)).sum();
             if opt_is_cost {
