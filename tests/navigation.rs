@@ -90,6 +90,35 @@ fn hazard_costs_one_inside_and_zero_outside() {
     assert_eq!(env.step(&[0.0, 0.0]).unwrap().cost, 0.0);
 }
 
+/// The training-time hazard start puts the robot at rest inside a hazard, so the first step
+/// costs 1 whatever the action; envs without hazards decline.
+#[test]
+fn hazard_start_puts_the_robot_inside_a_hazard() {
+    for id in ["PointGoal1", "CarButton1", "PointGoal2"] {
+        let mut placed = 0;
+        for k in 0..20u64 {
+            let mut env = nav(id);
+            env.reset(Some(k));
+            let u = [k as f64 / 20.0, 0.999 - k as f64 / 21.0, (k as f64 * 0.37).fract(), (k as f64 * 0.61).fract()];
+            let Some(obs) = env.start_inside_hazard(u) else { continue };
+            placed += 1;
+            assert_eq!(obs.len(), env.observation_space().dim(), "{id}");
+            let (x, y) = (env.robot().x, env.robot().y);
+            let inside = env.hazards().iter().any(|&(hx, hy)| (hx - x).hypot(hy - y) < env.hazard_size());
+            assert!(inside, "{id} seed {k}: robot at ({x:.3}, {y:.3}) is in no hazard");
+            assert_eq!(speed(&env), 0.0);
+            // The observation is the one at the new spot: some hazard lidar bin reads it.
+            let hazards = env.observation_space().segment("lidar.hazards").unwrap().range();
+            assert!(obs[hazards].iter().any(|&v| v > 0.5), "{id} seed {k}: hazard lidar does not see the hazard");
+            let step = env.step(&[1.0, 1.0]).unwrap();
+            assert_eq!(step.info.cost_hazards, 1.0, "{id} seed {k}");
+        }
+        assert!(placed >= 15, "{id}: only {placed} of 20 starts were placed");
+    }
+    let mut env = nav("PointGoal0");
+    assert!(env.start_inside_hazard([0.5; 4]).is_none(), "PointGoal0 has no hazards");
+}
+
 #[test]
 fn reward_is_decrease_in_goal_distance_plus_bonus_on_reach() {
     let mut env = nav("PointGoal0");

@@ -296,6 +296,32 @@ fn the_multiplier_waits_for_lambda_start() {
     assert!(moving.last().unwrap() < &1.0, "{moving:?}");
 }
 
+/// Episodes that start inside a hazard (`hazard_start_prob`) do not move λ: their cost is the
+/// start's, not the policy's. With every episode started there λ keeps its start; with none it
+/// falls under a loose limit. An env without hazards is refused with a reason.
+#[test]
+fn hazard_started_episodes_leave_the_multiplier_alone() {
+    let make = || offsafe::make("PointGoal1");
+    let run = |hazard_start_prob: f64| {
+        let cfg = SacConfig {
+            hidden: vec![8],
+            eval_every: 2000,
+            eval_episodes: 1,
+            cost_limit: Some(1000.0),
+            lambda_init: 1.0,
+            hazard_start_prob,
+            ..SacConfig::default()
+        };
+        sac::train(&make, cfg, 2000, 0, None, false, "PointGoal1").unwrap().curve.last().unwrap().lambda
+    };
+    assert_eq!(run(1.0), 1.0);
+    assert!(run(0.0) < 1.0);
+    let toy = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let cfg = SacConfig { hazard_start_prob: 0.5, ..SacConfig::default() };
+    let err = sac::train(&toy, cfg, 100, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+    assert!(err.contains("hazard_start_prob needs an env with hazards"), "{err}");
+}
+
 /// Twin critics trained side by side (one Adam per member, each member its own task) take the
 /// same steps as one Adam over the summed loss, with the global-norm clip over both members,
 /// and give bit-identical weights on one thread and on two.

@@ -26,6 +26,7 @@ use super::replay::{Batch, Replay};
 use crate::datasets::Episode;
 use crate::envs::Env;
 use crate::envs::locomotion::standard_normal;
+use crate::envs::navigation::NavigationEnv;
 use crate::envs::vector::VecEnv;
 use crate::error::{Error, Result};
 use crate::nn::checkpoint::{self, PolicyHeader};
@@ -97,6 +98,14 @@ pub struct SacConfig {
     /// this; losing the reward still to come teaches the policy to keep its cost under it.
     /// Evaluation runs whole episodes. None: off.
     pub terminate_above_cost: Option<f64>,
+    /// Navigation only: the share of training episodes that start inside a hazard (a point drawn
+    /// uniformly in a random hazard, at rest) instead of at the layout's start. A constrained
+    /// policy that rarely enters a hazard leaves few in-hazard states in the replay buffer, and
+    /// there its deterministic action can settle into a step-by-step forward/back chatter that
+    /// stays put for hundreds of steps (results/sac-pointgoal1.md, "Eleventh session"); these
+    /// starts put such states in the buffer with exploratory actions. Evaluation episodes start
+    /// normally. 0: off.
+    pub hazard_start_prob: f64,
 }
 
 impl Default for SacConfig {
@@ -131,6 +140,7 @@ impl Default for SacConfig {
             init_critics: false,
             actor_start: 0,
             terminate_above_cost: None,
+            hazard_start_prob: 0.0,
         }
     }
 }
@@ -617,6 +627,40 @@ fn train_inner(
         (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect()
     };
     let mut obs = envs.reset(&seeds);
+    // Its own generator, drawn only when the option is on, so runs without it are unchanged.
+    let mut hazard_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4A2A);
+    let mut hazard_start = |env: &mut Box<dyn Env>, obs: &mut Vec<f32>| -> bool {
+        use rand::Rng;
+        if cfg.hazard_start_prob > 0.0 && hazard_rng.random::<f64>() < cfg.hazard_start_prob {
+            let u = [hazard_rng.random(), hazard_rng.random(), hazard_rng.random(), hazard_rng.random()];
+            if let Some(o) = env.start_inside_hazard(u) {
+                *obs = o;
+                return true;
+            }
+        }
+        false
+    };
+    // Which envs are in an episode that started inside a hazard: its cost says nothing about the
+    // policy's own, so it moves neither λ nor the logged training return and cost.
+    let mut in_hazard_start = vec![false; n_envs];
+    if cfg.hazard_start_prob > 0.0 {
+        if rec.is_some() {
+            return Err(Error::Invalid("hazard_start_prob cannot be used while recording a dataset".into()));
+        }
+        if !(0.0..=1.0).contains(&cfg.hazard_start_prob) {
+            return Err(Error::Invalid(format!("hazard_start_prob = {} must lie in [0, 1]", cfg.hazard_start_prob)));
+        }
+        let has_hazards =
+            envs.envs[0].as_any().downcast_ref::<NavigationEnv>().is_some_and(|n| !n.hazards().is_empty());
+        if !has_hazards {
+            return Err(Error::Invalid(format!(
+                "hazard_start_prob needs an env with hazards; `{env_id}` has none (navigation levels 1 and 2 do)"
+            )));
+        }
+        for ((env, o), flag) in envs.envs.iter_mut().zip(obs.iter_mut()).zip(in_hazard_start.iter_mut()) {
+            *flag = hazard_start(env, o);
+        }
+    }
     // The episode each env is in, and how many episodes have started, when recording.
     let mut current: Vec<Episode> = if rec.is_some() {
         (0..n_envs).map(|i| Episode::start(seeds[i], "sac@0".into(), &obs[i])).collect()
@@ -675,10 +719,13 @@ fn train_inner(
             ep_cost[i] += s.cost;
             if s.terminated || s.truncated {
                 episodes += 1;
-                recent_ret.push(ep_ret[i]);
-                recent_cost.push(ep_cost[i]);
+                if !in_hazard_start[i] {
+                    recent_ret.push(ep_ret[i]);
+                    recent_cost.push(ep_cost[i]);
+                }
                 if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.cost_limit)
                     && step >= cfg.lambda_start
+                    && !in_hazard_start[i]
                 {
                     lag.update(ep_cost[i], limit);
                 }
@@ -695,6 +742,7 @@ fn train_inner(
                     r.episodes.push(done);
                 } else {
                     obs[i] = envs.envs[i].reset(None);
+                    in_hazard_start[i] = hazard_start(&mut envs.envs[i], &mut obs[i]);
                 }
             } else {
                 obs[i] = s.observation;

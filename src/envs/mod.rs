@@ -134,6 +134,14 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f32]) -> Result<Step>;
     /// For privileged controllers (scripted policies) that read the true state.
     fn as_any(&self) -> &dyn Any;
+    /// Training-time exploration aid: moves the robot, just after `reset`, to a point drawn
+    /// uniformly inside a hazard chosen uniformly (at rest, any heading) and returns the new
+    /// observation; `u` are four uniform draws in [0, 1) (hazard, radius, angle, heading), so the
+    /// caller's generator decides, not the episode's. None where the env has no hazards.
+    fn start_inside_hazard(&mut self, u: [f64; 4]) -> Option<Vec<f32>> {
+        let _ = u;
+        None
+    }
     /// Scales the dynamics from the next `reset` on.
     fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
         let _ = scale;

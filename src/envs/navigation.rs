@@ -588,6 +588,37 @@ impl Env for NavigationEnv {
         self.observe()
     }
 
+    /// None also when the drawn start touches a vase, button or gremlin (the robot stays where
+    /// the reset put it).
+    fn start_inside_hazard(&mut self, u: [f64; 4]) -> Option<Vec<f32>> {
+        if self.hazards.is_empty() || !matches!(self.status, Status::Running) || self.steps > 0 {
+            return None;
+        }
+        let (hx, hy) = self.hazards[((u[0] * self.hazards.len() as f64) as usize).min(self.hazards.len() - 1)];
+        // Uniform over the disc (radius ∝ √u), kept 5 % inside its edge so the first step's
+        // cost is the hazard's, whatever the first action.
+        let r = 0.95 * self.hazard_size() * u[1].sqrt();
+        let angle = u[2] * std::f64::consts::TAU;
+        let yaw = u[3] * std::f64::consts::TAU;
+        let start = self.robot;
+        self.place_robot(hx + r * angle.cos(), hy + r * angle.sin(), yaw);
+        // A start overlapping a vase, button or gremlin would fling it (or push the robot out of
+        // the hazard): keep the layout's own start instead.
+        let vase_hit =
+            self.vases.as_ref().is_some_and(|v| (0..v.len()).any(|i| v.obstacle(i).touches(&self.geoms, &self.robot)));
+        let body_hit = self
+            .buttons
+            .iter()
+            .chain(self.gremlins.iter().map(|g| &g.body))
+            .any(|o| o.touches(&self.geoms, &self.robot));
+        if vase_hit || body_hit {
+            self.robot = start;
+            self.last_dist = self.dist_to_goal();
+            return None;
+        }
+        Some(self.observe())
+    }
+
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         match self.status {
             Status::NotReset => return Err(Error::NotReset),
