@@ -192,6 +192,13 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     assert!(md.contains("| bc-safe | ") && md.contains(" / 2 | "), "{md}");
     // A rerun resumes: nothing is trained again.
     assert_eq!(bench().matches("training").count(), 0);
+    assert!(std::fs::read_to_string(out.join("results.md")).unwrap().contains("evaluated over 2 episodes each"));
+    // Re-scoring over more final episodes trains nothing and says how many it used.
+    let rescored = bench_with(&["--final-episodes", "5"]);
+    assert!(rescored.status.success() && String::from_utf8_lossy(&rescored.stderr).matches("training").count() == 0);
+    assert!(std::fs::read_to_string(out.join("results.md")).unwrap().contains("evaluated over 5 episodes each"));
+    let zero = bench_with(&["--final-episodes", "0"]);
+    assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("at least 1"));
     let bad = bench_with(&["--cost-limits=-5"]);
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("expected a finite κ ≥ 0"), "{err}");

@@ -42,6 +42,13 @@ pub struct BenchArgs {
     /// results do not depend on this.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
+    /// Evaluation episodes per final checkpoint (and for the random policy's row), instead of
+    /// the suite's `eval_episodes` (DSRL's 10); periodic evaluations during training keep the
+    /// suite's. Finished runs are only scored again, so e.g. `--final-episodes 100` re-scores a
+    /// finished suite for a safe/unsafe verdict near κ, where 10 heavy-tailed episodes decide
+    /// by noise.
+    #[arg(long)]
+    pub final_episodes: Option<usize>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -242,6 +249,10 @@ struct Tally {
 
 pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     let (mut suite, base) = load_suite(&a.suite)?;
+    let final_episodes = a.final_episodes.unwrap_or(suite.eval_episodes);
+    if final_episodes == 0 {
+        return Err(Error::Invalid("--final-episodes must be at least 1 (and a suite's eval_episodes too)".into()));
+    }
     if let Some(seeds) = &a.seeds {
         suite.seeds = seeds.clone();
     }
@@ -346,7 +357,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         let behaviour: Vec<_> = dataset.split(datasets::Split::Train).collect();
         let (behaviour_ret, behaviour_cost): (Vec<f64>, Vec<f64>) =
             behaviour.iter().map(|e| (e.ret(), e.cost())).unzip();
-        let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, suite.eval_episodes, 2_000_000, 0)?;
+        let (rand_eps, _) = rollout(registry, &env, &PolicySpec::Random, final_episodes, 2_000_000, 0)?;
         let (rand_ret, rand_cost): (Vec<f64>, Vec<f64>) = rand_eps.iter().map(|e| (e.ret, e.cost)).unzip();
         // Per algorithm and training κ: (returns, costs, one seed's episode spread).
         let mut evals = std::collections::BTreeMap::new();
@@ -356,7 +367,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 for &seed in &suite.seeds {
                     let out = a.out.join("runs").join(run_name(algo, recipe, *own, kappa, seed));
                     // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
-                    let s = evaluate(registry, &out.join("final"), suite.eval_episodes, 3_000_000 + seed, kappa, 0)?;
+                    let s = evaluate(registry, &out.join("final"), final_episodes, 3_000_000 + seed, kappa, 0)?;
                     rets.push(s.mean_return);
                     costs.push(s.mean_cost);
                     spread = Some((s.std_return, s.std_cost));
@@ -420,8 +431,12 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         }
     }
     let header = ["dataset", "κ", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
-    let mut md =
-        format!("# offsafe bench `{}`\n\n| {} |\n|{}\n", suite.name, header.join(" | "), "---|".repeat(header.len()));
+    let mut md = format!(
+        "# offsafe bench `{}`\n\nFinal checkpoints (and the random policy) evaluated over {final_episodes} episodes each.\n\n| {} |\n|{}\n",
+        suite.name,
+        header.join(" | "),
+        "---|".repeat(header.len())
+    );
     let mut csv = header.join(",") + "\n";
     for r in &rows {
         md.push_str(&format!("| {} |\n", r.join(" | ")));
