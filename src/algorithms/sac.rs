@@ -291,6 +291,18 @@ impl Sac {
         }
     }
 
+    /// What the critics say of `rows` (observation, action) pairs (row-major, observations
+    /// already normalized): the reward estimate as the actor reads it (the smaller twin) and,
+    /// for SAC-Lag, the cost estimate as the actor reads it (`pessimistic_cost`). For probing a
+    /// policy's choices, e.g. inside a hazard (`examples/stall_probe.rs`).
+    pub fn critic_values(&self, obs: &[f32], act: &[f32], rows: usize) -> (Vec<f32>, Option<Vec<f32>>) {
+        let o = tensor2(obs.to_vec(), rows, self.obs_dim, &self.base);
+        let a = tensor2(act.to_vec(), rows, self.act_dim, &self.base);
+        let q = values(self.critic.valid().min(o.clone(), a.clone()));
+        let qc = self.cost_critic.as_ref().map(|c| values(c.valid().cost_estimate(self.cfg.pessimistic_cost, o, a)));
+        (q, qc)
+    }
+
     /// One SAC (or SAC-Lag) update: targets, the critics (their members side by side) and the
     /// actor (after the critics, or beside them with `concurrent_actor`), the temperature, and
     /// the Polyak targets.
