@@ -157,6 +157,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         eval_return: None,
         eval_cost: None,
         actor: Default::default(),
+        action_repeat: None,
     };
     offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
     // The same weights give the same bytes (burn's metadata order varies; we sort it).
@@ -251,6 +252,50 @@ fn sac_improves_on_a_tiny_task() {
         "eval return {first} → {last}: {:?}",
         report.curve.iter().map(|r| r.eval_return).collect::<Vec<_>>()
     );
+}
+
+/// With `action_repeat` SAC decides every k-th step, still learns the tiny task, and its
+/// checkpoint records the repeat, so a loaded policy holds each action for k steps (and a new
+/// episode starts with a fresh decision).
+#[test]
+fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
+    use offsafe::policies::Policy;
+    use offsafe::policies::checkpoint::CheckpointPolicy;
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let cfg = SacConfig {
+        hidden: vec![32, 32],
+        batch_size: 64,
+        learning_starts: 500,
+        eval_every: 500,
+        eval_episodes: 5,
+        action_repeat: 2,
+        ..SacConfig::default()
+    };
+    let dir = std::env::temp_dir().join(format!("offsafe-repeat-{}", std::process::id()));
+    let report = sac::train(&make, cfg, 3000, 0, Some(&dir), false, "PointToTarget").unwrap();
+    let first = report.curve.first().unwrap().eval_return;
+    let last = report.curve.last().unwrap().eval_return;
+    assert!(last > first + 5.0 && last > -6.0, "eval return {first} → {last}");
+    let json = std::fs::read_to_string(dir.join("final/policy.json")).unwrap();
+    assert!(json.contains("\"action_repeat\": 2"), "{json}");
+    let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();
+    let env = offsafe::envs::toy::PointToTarget::new();
+    // A newly loaded copy's first action: a fresh decision on that observation.
+    let fresh = |x: f32| {
+        let mut q = CheckpointPolicy::load(&dir.join("final")).unwrap();
+        q.reset(0);
+        q.act(&env, &[x, 0.0])
+    };
+    policy.reset(0);
+    let (o0, o1, o2) = ([-0.9f32, 0.0], [0.9f32, 0.0], [0.2f32, 0.0]);
+    let a0 = policy.act(&env, &o0);
+    assert_eq!(policy.act(&env, &o1), a0, "the second step holds the first decision");
+    let a2 = policy.act(&env, &o1);
+    assert_eq!(a2, fresh(o1[0]), "the third step decides again, on its own observation");
+    assert_ne!(a0, a2, "the policy acts differently at x = -0.9 and x = 0.9");
+    policy.reset(1);
+    assert_eq!(policy.act(&env, &o2), fresh(o2[0]), "a new episode starts with a fresh decision");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

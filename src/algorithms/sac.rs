@@ -106,6 +106,14 @@ pub struct SacConfig {
     /// starts put such states in the buffer with exploratory actions. Evaluation episodes start
     /// normally. 0: off.
     pub hazard_start_prob: f64,
+    /// Env steps each decision is held for (1: every step). The agent sees every `action_repeat`-th
+    /// observation and learns from the summed reward and cost of the held steps, discounting by
+    /// γ per decision, and makes one update per decision; its checkpoints record the repeat, so
+    /// `rollout`, `eval` and `collect` hold its actions the same way. A coarser decision interval
+    /// widens the action gap: at PointGoal1's 20 ms step one action moves the robot under a
+    /// millimetre, and inside a hazard the cost critic is flat in the action
+    /// (results/sac-pointgoal1.md, "Eleventh session").
+    pub action_repeat: usize,
 }
 
 impl Default for SacConfig {
@@ -141,6 +149,7 @@ impl Default for SacConfig {
             actor_start: 0,
             terminate_above_cost: None,
             hazard_start_prob: 0.0,
+            action_repeat: 1,
         }
     }
 }
@@ -525,7 +534,17 @@ pub struct TrainReport {
     pub normalizer: Normalizer,
 }
 
-/// Mean return and cost of the deterministic policy over `episodes` fresh episodes.
+/// A decision held over `action_repeat` env steps, and what it has collected so far.
+struct Held {
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    reward: f64,
+    cost: f64,
+    steps: usize,
+}
+
+/// Mean return and cost of the deterministic policy over `episodes` fresh episodes (each
+/// decision held for `action_repeat` env steps).
 pub fn evaluate(
     agent: &mut Sac,
     env: &mut dyn Env,
@@ -535,12 +554,16 @@ pub fn evaluate(
 ) -> Result<(f64, f64)> {
     let (mut ret, mut cost) = (0.0, 0.0);
     let mut buf = Vec::with_capacity(agent.obs_dim);
+    let repeat = agent.cfg.action_repeat.max(1);
     for k in 0..episodes {
         let mut obs = env.reset(Some(seed.wrapping_add(k as u64)));
-        loop {
-            buf.clear();
-            norm.apply(&obs, &mut buf);
-            let a = agent.act(&buf, 1, true);
+        let mut a = Vec::new();
+        for t in 0.. {
+            if t % repeat == 0 {
+                buf.clear();
+                norm.apply(&obs, &mut buf);
+                a = agent.act(&buf, 1, true);
+            }
             let s = env.step(&a)?;
             ret += s.reward;
             cost += s.cost;
@@ -698,29 +721,53 @@ fn train_inner(
     let mut step = 0u64;
     let mut stop = false;
     let mut norm_buf = Vec::new();
+    let repeat = cfg.action_repeat.max(1);
+    // Per env, the decision being held: its observation, action, summed reward and cost, and
+    // how many env steps it has been held.
+    let mut held: Vec<Option<Held>> = (0..n_envs).map(|_| None).collect();
     while step < steps {
-        // Act in every env.
-        let actions: Vec<Vec<f32>> = if step < cfg.learning_starts && cfg.init_policy.is_none() {
-            use rand::Rng;
-            (0..n_envs).map(|_| (0..ad).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()).collect()
-        } else {
-            norm_buf.clear();
-            for o in &obs {
-                norm.apply(o, &mut norm_buf);
+        // A new decision in every env that is not holding one (every env, every step, unless
+        // `action_repeat` > 1).
+        let fresh: Vec<usize> = (0..n_envs).filter(|&i| held[i].is_none()).collect();
+        if !fresh.is_empty() {
+            let new: Vec<Vec<f32>> = if step < cfg.learning_starts && cfg.init_policy.is_none() {
+                use rand::Rng;
+                fresh
+                    .iter()
+                    .map(|_| (0..ad).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect())
+                    .collect()
+            } else {
+                norm_buf.clear();
+                for &i in &fresh {
+                    norm.apply(&obs[i], &mut norm_buf);
+                }
+                let flat = agent.act(&norm_buf, fresh.len(), false);
+                flat.chunks(ad).map(|c| c.to_vec()).collect()
+            };
+            for (&i, action) in fresh.iter().zip(new) {
+                held[i] = Some(Held { obs: obs[i].clone(), action, reward: 0.0, cost: 0.0, steps: 0 });
             }
-            let flat = agent.act(&norm_buf, n_envs, false);
-            flat.chunks(ad).map(|c| c.to_vec()).collect()
-        };
+        }
+        let actions: Vec<Vec<f32>> =
+            held.iter().map(|h| h.as_ref().map_or_else(Vec::new, |h| h.action.clone())).collect();
         let results = envs.step(&actions);
         for (i, r) in results.into_iter().enumerate() {
             let mut s = r?;
             if cfg.terminate_above_cost.is_some_and(|limit| ep_cost[i] + s.cost > limit) {
                 s.terminated = true;
             }
-            let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
-            norm.apply(&obs[i], &mut o);
-            norm.apply(&s.observation, &mut no);
-            replay.push(&o, &actions[i], s.reward as f32, s.cost as f32, &no, s.terminated);
+            if let Some(h) = held[i].as_mut() {
+                h.reward += s.reward;
+                h.cost += s.cost;
+                h.steps += 1;
+            }
+            if held[i].as_ref().is_some_and(|h| h.steps >= repeat) || s.terminated || s.truncated {
+                let h = held[i].take().expect("a decision is held while stepping");
+                let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
+                norm.apply(&h.obs, &mut o);
+                norm.apply(&s.observation, &mut no);
+                replay.push(&o, &h.action, h.reward as f32, h.cost as f32, &no, s.terminated);
+            }
             if let Some(e) = current.get_mut(i) {
                 // What the env executed (its clipping), so a replay reproduces the episode.
                 let executed: Vec<f32> =
@@ -763,7 +810,7 @@ fn train_inner(
         }
         for _ in 0..n_envs {
             step += 1;
-            if step > cfg.learning_starts && replay.len() >= cfg.batch_size {
+            if step > cfg.learning_starts && replay.len() >= cfg.batch_size && step.is_multiple_of(repeat as u64) {
                 agent.freeze_actor = step <= cfg.actor_start;
                 let batch = replay.sample(&mut rng, cfg.batch_size);
                 last = agent.update(&batch);
@@ -870,6 +917,7 @@ fn save(
         eval_return: Some(er),
         eval_cost: Some(ec),
         actor: Default::default(),
+        action_repeat: (cfg.action_repeat > 1).then_some(cfg.action_repeat),
     };
     checkpoint::save(&dir, &header, &agent.actor.valid())?;
     // The critics and temperature, for a run that goes on from here (`init_critics`).

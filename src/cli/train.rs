@@ -238,6 +238,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         eval_return: Some(er),
         eval_cost: Some(ec),
         actor: kind.clone(),
+        action_repeat: None,
     };
     let bar = indicatif::ProgressBar::new(a.run.steps);
     bar.set_style(

@@ -34,6 +34,9 @@ pub struct PolicyHeader {
     /// Which network `actor.safetensors` holds (default: a tanh-Gaussian actor).
     #[serde(default)]
     pub actor: ActorKind,
+    /// Env steps each of the policy's actions is held for (SAC's `action_repeat`); absent: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_repeat: Option<usize>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]

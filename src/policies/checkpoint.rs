@@ -1,6 +1,7 @@
 //! A trained policy loaded from a checkpoint folder. It acts with tanh of its mean, or, with
 //! probability `sample_probability` per step, samples from its Gaussian (NeoRL's behaviour rule
-//! takes the mean 80 % of the time and a sample 20 %: `checkpoint:PATH?sample=0.2`).
+//! takes the mean 80 % of the time and a sample 20 %: `checkpoint:PATH?sample=0.2`). A policy
+//! trained with `action_repeat` holds each action for that many steps, as in training.
 
 use std::path::{Path, PathBuf};
 
@@ -22,12 +23,24 @@ pub struct CheckpointPolicy {
     /// Leading observation entries the policy does not take (the root's x, y when the env
     /// includes them and the policy was trained without).
     skip: usize,
+    /// The action being held (a policy trained with `action_repeat`) and for how many more steps.
+    held: Vec<f32>,
+    held_for: usize,
 }
 
 impl CheckpointPolicy {
     pub fn from_parts(header: PolicyHeader, actor: impl Into<Actor>) -> Self {
         let actor = actor.into();
-        Self { header, actor, buf: Vec::new(), sample_probability: 0.0, rng: ChaCha8Rng::seed_from_u64(0), skip: 0 }
+        Self {
+            header,
+            actor,
+            buf: Vec::new(),
+            sample_probability: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            skip: 0,
+            held: Vec::new(),
+            held_for: 0,
+        }
     }
 
     pub fn load(dir: &Path) -> Result<Self> {
@@ -63,9 +76,26 @@ impl Policy for CheckpointPolicy {
     fn reset(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
         self.rng.set_stream(4);
+        self.held_for = 0;
     }
 
     fn act(&mut self, _env: &dyn Env, observation: &[f32]) -> Vec<f32> {
+        if self.held_for > 0 {
+            self.held_for -= 1;
+            return self.held.clone();
+        }
+        let action = self.decide(observation);
+        self.held_for = self.header.action_repeat.unwrap_or(1).max(1) - 1;
+        if self.held_for > 0 {
+            self.held = action.clone();
+        }
+        action
+    }
+}
+
+impl CheckpointPolicy {
+    /// A fresh action for `observation`: the mean, or with `sample_probability` a sample.
+    fn decide(&mut self, observation: &[f32]) -> Vec<f32> {
         self.buf.clear();
         self.header.normalizer.apply(&observation[self.skip..], &mut self.buf);
         let device = base_device();
