@@ -332,6 +332,14 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         let (cost, limit) = (r["mean_cost"].as_float().unwrap(), r["cost_limit"].as_float().unwrap());
         assert!(cost <= limit, "{}: cost {cost} above its limit {limit}", r["path"]);
     }
+    // The level trained with action repeat keeps its limit on the fresh episodes too, and its
+    // policy file tells every loader to hold each action for 4 steps.
+    let repeat = rows.iter().find(|r| r["level"].as_str() == Some("safe-k40-repeat4")).expect("safe-k40-repeat4");
+    assert!(repeat["confirm_mean_cost"].as_float().unwrap() <= 40.0);
+    let policy =
+        offsafe::policies::checkpoint::CheckpointPolicy::load(&PathBuf::from(repeat["path"].as_str().unwrap()))
+            .unwrap();
+    assert_eq!(policy.header.action_repeat, Some(4));
     // Within each env the quality levels rank as their names say (the manifest's 20-episode means).
     let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();
     envs.dedup();
