@@ -276,6 +276,9 @@ fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
     let first = report.curve.first().unwrap().eval_return;
     let last = report.curve.last().unwrap().eval_return;
     assert!(last > first + 5.0 && last > -6.0, "eval return {first} → {last}");
+    let zero = SacConfig { action_repeat: 0, ..SacConfig::default() };
+    let err = sac::train(&make, zero, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+    assert!(err.contains("at least 1 env step"), "{err}");
     let json = std::fs::read_to_string(dir.join("final/policy.json")).unwrap();
     assert!(json.contains("\"action_repeat\": 2"), "{json}");
     let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();

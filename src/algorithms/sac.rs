@@ -103,8 +103,8 @@ pub struct SacConfig {
     /// policy that rarely enters a hazard leaves few in-hazard states in the replay buffer, and
     /// there its deterministic action can settle into a step-by-step forward/back chatter that
     /// stays put for hundreds of steps (results/sac-pointgoal1.md, "Eleventh session"); these
-    /// starts put such states in the buffer with exploratory actions. Evaluation episodes start
-    /// normally. 0: off.
+    /// starts put such states in the buffer with exploratory actions (on PointGoal1 that did not
+    /// make the stall rarer; `action_repeat` did). Evaluation episodes start normally. 0: off.
     pub hazard_start_prob: f64,
     /// Env steps each decision is held for (1: every step). The agent sees every `action_repeat`-th
     /// observation and learns from the summed reward and cost of the held steps, discounting by
@@ -638,6 +638,9 @@ fn train_inner(
     if rec.is_some() && cfg.terminate_above_cost.is_some() {
         // A recorded episode must be what the env did; an early-terminated one is not.
         return Err(Error::Invalid("terminate_above_cost cannot be used while recording a dataset".into()));
+    }
+    if cfg.action_repeat == 0 {
+        return Err(Error::Invalid("action_repeat = 0: each decision must be held for at least 1 env step".into()));
     }
     let n_envs = cfg.num_envs.max(1);
     let mut envs = VecEnv::new(n_envs, make_env)?;
