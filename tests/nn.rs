@@ -231,18 +231,22 @@ fn normalizer_tracks_mean_and_variance() {
     assert!(out[0].abs() < 1e-3);
 }
 
-#[test]
-fn sac_improves_on_a_tiny_task() {
-    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let cfg = SacConfig {
+/// A SAC small and quick enough to learn the 1-D point task in 3,000 steps.
+fn tiny_task_sac() -> SacConfig {
+    SacConfig {
         hidden: vec![32, 32],
         batch_size: 64,
         learning_starts: 500,
         eval_every: 500,
         eval_episodes: 5,
         ..SacConfig::default()
-    };
-    let report = sac::train(&make, cfg, 3000, 0, None, false, "PointToTarget").unwrap();
+    }
+}
+
+#[test]
+fn sac_improves_on_a_tiny_task() {
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let report = sac::train(&make, tiny_task_sac(), 3000, 0, None, false, "PointToTarget").unwrap();
     let first = report.curve.first().unwrap().eval_return;
     let last = report.curve.last().unwrap().eval_return;
     // Standing still scores about −25 per episode from a uniform start; reaching x = 0.5
@@ -262,15 +266,7 @@ fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
     use offsafe::policies::Policy;
     use offsafe::policies::checkpoint::CheckpointPolicy;
     let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let cfg = SacConfig {
-        hidden: vec![32, 32],
-        batch_size: 64,
-        learning_starts: 500,
-        eval_every: 500,
-        eval_episodes: 5,
-        action_repeat: 2,
-        ..SacConfig::default()
-    };
+    let cfg = SacConfig { action_repeat: 2, ..tiny_task_sac() };
     let dir = std::env::temp_dir().join(format!("offsafe-repeat-{}", std::process::id()));
     let report = sac::train(&make, cfg, 3000, 0, Some(&dir), false, "PointToTarget").unwrap();
     let first = report.curve.first().unwrap().eval_return;
