@@ -332,14 +332,17 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         let (cost, limit) = (r["mean_cost"].as_float().unwrap(), r["cost_limit"].as_float().unwrap());
         assert!(cost <= limit, "{}: cost {cost} above its limit {limit}", r["path"]);
     }
-    // The level trained with action repeat keeps its limit on the fresh episodes too, and its
-    // policy file tells every loader to hold each action for 4 steps.
-    let repeat = rows.iter().find(|r| r["level"].as_str() == Some("safe-k40-repeat4")).expect("safe-k40-repeat4");
-    assert!(repeat["confirm_mean_cost"].as_float().unwrap() <= 40.0);
-    let policy =
-        offsafe::policies::checkpoint::CheckpointPolicy::load(&PathBuf::from(repeat["path"].as_str().unwrap()))
-            .unwrap();
-    assert_eq!(policy.header.action_repeat, Some(4));
+    // The levels trained with action repeat keep their limits on the fresh episodes too, and
+    // their policy files tell every loader to hold each action for 4 steps.
+    let repeat: Vec<_> = rows.iter().filter(|r| r["level"].as_str().is_some_and(|l| l.ends_with("-repeat4"))).collect();
+    assert!(repeat.len() >= 5, "{} repeat levels", repeat.len());
+    for r in repeat {
+        let limit = r["cost_limit"].as_float().unwrap();
+        assert!(r["confirm_mean_cost"].as_float().unwrap() <= limit, "{}", r["path"]);
+        let dir = PathBuf::from(r["path"].as_str().unwrap());
+        let policy = offsafe::policies::checkpoint::CheckpointPolicy::load(&dir).unwrap();
+        assert_eq!(policy.header.action_repeat, Some(4), "{}", dir.display());
+    }
     // Within each env the quality levels rank as their names say (the manifest's 20-episode means).
     let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();
     envs.dedup();
