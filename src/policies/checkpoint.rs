@@ -70,6 +70,22 @@ impl CheckpointPolicy {
         }
         Ok(())
     }
+
+    /// A fresh action for `observation`: the mean, or with `sample_probability` a sample.
+    fn decide(&mut self, observation: &[f32]) -> Vec<f32> {
+        self.buf.clear();
+        self.header.normalizer.apply(&observation[self.skip..], &mut self.buf);
+        let device = base_device();
+        let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &device);
+        if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
+            let ad = self.header.action_dim;
+            let eps: Vec<f32> =
+                (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
+            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)))
+        } else {
+            values(self.actor.mean_action(o))
+        }
+    }
 }
 
 impl Policy for CheckpointPolicy {
@@ -90,24 +106,6 @@ impl Policy for CheckpointPolicy {
             self.held = action.clone();
         }
         action
-    }
-}
-
-impl CheckpointPolicy {
-    /// A fresh action for `observation`: the mean, or with `sample_probability` a sample.
-    fn decide(&mut self, observation: &[f32]) -> Vec<f32> {
-        self.buf.clear();
-        self.header.normalizer.apply(&observation[self.skip..], &mut self.buf);
-        let device = base_device();
-        let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &device);
-        if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
-            let ad = self.header.action_dim;
-            let eps: Vec<f32> =
-                (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
-            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)))
-        } else {
-            values(self.actor.mean_action(o))
-        }
     }
 }
 
