@@ -724,7 +724,7 @@ fn train_inner(
     let mut step = 0u64;
     let mut stop = false;
     let mut norm_buf = Vec::new();
-    let repeat = cfg.action_repeat.max(1);
+    let repeat = cfg.action_repeat;
     // Per env, the decision being held: its observation, action, summed reward and cost, and
     // how many env steps it has been held.
     let mut held: Vec<Option<Held>> = (0..n_envs).map(|_| None).collect();
@@ -752,20 +752,19 @@ fn train_inner(
             }
         }
         let actions: Vec<Vec<f32>> =
-            held.iter().map(|h| h.as_ref().map_or_else(Vec::new, |h| h.action.clone())).collect();
+            held.iter().map(|h| h.as_ref().expect("every env holds a decision").action.clone()).collect();
         let results = envs.step(&actions);
         for (i, r) in results.into_iter().enumerate() {
             let mut s = r?;
             if cfg.terminate_above_cost.is_some_and(|limit| ep_cost[i] + s.cost > limit) {
                 s.terminated = true;
             }
-            if let Some(h) = held[i].as_mut() {
-                h.reward += s.reward;
-                h.cost += s.cost;
-                h.steps += 1;
-            }
-            if held[i].as_ref().is_some_and(|h| h.steps >= repeat) || s.terminated || s.truncated {
-                let h = held[i].take().expect("a decision is held while stepping");
+            let h = held[i].as_mut().expect("every env holds a decision while it steps");
+            h.reward += s.reward;
+            h.cost += s.cost;
+            h.steps += 1;
+            if h.steps >= repeat || s.terminated || s.truncated {
+                let h = held[i].take().expect("checked above");
                 let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
                 norm.apply(&h.obs, &mut o);
                 norm.apply(&s.observation, &mut no);
