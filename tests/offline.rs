@@ -12,7 +12,8 @@ use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{
-    CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta, variational_weights,
+    ConstraintStates, CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta,
+    variational_weights,
 };
 use offsafe::datasets::Flat;
 use offsafe::nn::{base_device, tensor2, train_device, values};
@@ -678,4 +679,56 @@ fn every_shipped_algorithm_config_parses() {
     let voce: VoceConfig =
         read_config(Some(std::path::Path::new("datasets/configs/voce-persistent-budget.toml"))).unwrap();
     assert!(voce.persistent_lambda && voce.pessimistic_cost);
+    let voce: VoceConfig =
+        read_config(Some(std::path::Path::new("datasets/configs/voce-initial-budget.toml"))).unwrap();
+    assert!(voce.persistent_lambda && voce.constraint_states == ConstraintStates::Initial);
+}
+
+/// VOCE's persistent λ held to ĉ on the initial states (the paper's Eq. 8) or on the batch's:
+/// in `tiny()` only the first steps of two of the four episodes cost (s₀ = 1.0 and 0.6 decay
+/// toward 0; cost where s > 0.5), so the initial states' discounted cost (≈ (7.7 + 2)/4 ≈ 2.4)
+/// is far above the batch average (≈ 0.4). With ĉ ≈ 0.95 between them the two readings move λ
+/// in opposite directions (600 updates learn ≈ 0.55 and ≈ 1.3).
+#[test]
+fn voce_initial_state_constraint_reads_the_cost_where_episodes_start() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, true);
+    let budget = Budget::new(1.07, 0.99, 25);
+    assert!((budget.threshold - 0.95).abs() < 0.01, "ĉ = {}", budget.threshold);
+    let run = |states| {
+        let cfg = VoceConfig {
+            persistent_lambda: true,
+            lambda_lr: 0.02,
+            constraint_states: states,
+            initial_states: 16,
+            // Plain TD cost critics, read by their larger member.
+            cost_regularizer: CostRegularizer::UpperBound,
+            cost_upper_bound_weight: 0.0,
+            pessimistic_cost: true,
+            tau: 0.1,
+            critic_lr: 3e-3,
+            batch_size: 64,
+            ..tiny_voce()
+        };
+        cfg.check(&data).expect("a valid config");
+        let mut v = Voce::new(&data, cfg, 0, budget);
+        let mut last = vec![];
+        for _ in 0..600 {
+            last = v.update(&data);
+        }
+        let read = |k: &str| last.iter().find(|(n, _)| *n == k).map(|p| p.1);
+        (v.lambda, read("qc"), read("qc_initial"))
+    };
+    let (batch_lambda, batch_qc, none) = run(ConstraintStates::Batch);
+    assert!(none.is_none(), "the batch reading logs no initial-state estimate");
+    let (init_lambda, _, init_qc) = run(ConstraintStates::Initial);
+    let (batch_qc, init_qc) = (batch_qc.unwrap(), init_qc.expect("the initial-state estimate is logged"));
+    assert!(batch_qc < 0.95 && init_qc > 0.95, "estimates: batch {batch_qc}, initial {init_qc}");
+    assert_eq!(batch_lambda, 1e-6, "λ on the batch's states falls to its floor");
+    assert!(init_lambda > 0.5, "λ on the initial states rises: {init_lambda}");
+    // Bad combinations are refused with what would be right.
+    let lone = VoceConfig { constraint_states: ConstraintStates::Initial, ..tiny_voce() };
+    assert!(lone.check(&data).unwrap_err().contains("persistent_lambda = true"));
+    let none = VoceConfig { initial_states: 0, persistent_lambda: true, ..lone };
+    assert!(none.check(&data).unwrap_err().contains("initial_states ≥ 1"));
 }

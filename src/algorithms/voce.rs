@@ -16,7 +16,9 @@
 //!            faithful substitute for SLSQP on this smooth 2-D problem);
 //!            q_ik = softmax_k((Q_ik − λ·C_ik)/η)
 //!            (`persistent_lambda`: η alone is solved, λ carried over and stepped by
-//!            λ += lr·(Σ_k q_ik C_ik averaged over i − ĉ) after the weights are taken)
+//!            λ += lr·(Σ_k q_ik C_ik averaged over i − ĉ) after the weights are taken; over the
+//!            batch's states, or with `constraint_states = "initial"` over dataset initial states,
+//!            the paper's Eq. 8 constraint E_ρ(s0)[Σ_a q(a|s0)·Q_c(s0, a)] ≤ ĉ)
 //!   M-step:  `m_steps` gradient steps on
 //!            J = mean_ik q_ik·[log N(a_ik; μ_θ(s_i), Σ_b(s_i)) + log N(a_ik; μ_b(s_i), Σ_θ(s_i))]
 //!            (decoupled mean/covariance; global gradient norm clipped to 0.01)
@@ -29,7 +31,7 @@
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, activation};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -53,6 +55,18 @@ pub enum CostRegularizer {
     /// the sampled actions' log-sum-exp by more than the target, and decays to 0 otherwise, so
     /// the term only acts where sampled actions read cheaper than the data.
     UpperBoundTuned,
+}
+
+/// Where the persistent multiplier reads the cost it holds to ĉ.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ConstraintStates {
+    /// The batch's states (the released code): an average over the data's state distribution,
+    /// which on φ = 0.2 data is mostly states of trajectories over κ, not the policy's.
+    Batch,
+    /// Dataset initial states, as the paper's Eq. 8 writes the constraint (E over ρ(s0)): the
+    /// discounted cost of an episode started where the policy starts.
+    Initial,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -86,6 +100,10 @@ pub struct VoceConfig {
     /// which swings with each batch's cost estimate (results/offline-safe-pointgoal1-sac-10k.md).
     pub persistent_lambda: bool,
     pub lambda_lr: f64,
+    /// Which states the persistent λ's cost estimate averages over (needs `persistent_lambda`).
+    pub constraint_states: ConstraintStates,
+    /// Initial states drawn per update for `constraint_states = "initial"`.
+    pub initial_states: usize,
     pub reward_scale: f32,
     pub cost_scale: f32,
     pub done_on_timeout: bool,
@@ -113,11 +131,33 @@ impl Default for VoceConfig {
             pessimistic_cost: false,
             persistent_lambda: false,
             lambda_lr: 1e-3,
+            constraint_states: ConstraintStates::Batch,
+            initial_states: 64,
             reward_scale: 1.0,
             cost_scale: 1.0,
             done_on_timeout: false,
             normalize_observations: false,
         }
+    }
+}
+
+impl VoceConfig {
+    /// Refuses settings that do not go together, saying what would.
+    pub fn check(&self, data: &OfflineData) -> Result<(), String> {
+        if self.constraint_states == ConstraintStates::Initial {
+            if !self.persistent_lambda {
+                return Err("voce: constraint_states = \"initial\" steps the persistent multiplier; \
+                            set persistent_lambda = true (or constraint_states = \"batch\")"
+                    .into());
+            }
+            if self.initial_states == 0 || data.episode_starts.is_empty() {
+                return Err(format!(
+                    "voce: constraint_states = \"initial\" needs initial_states ≥ 1 (got {}) and a dataset with episodes",
+                    self.initial_states
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -256,9 +296,13 @@ pub fn solve_eta(q: &[f32], c: &[f32], n: usize, eps: f64, eta: f64, lambda: f64
 /// and costs C_ik: ∂g/∂λ = ĉ − E_q[C], so λ rises while the variational distribution's expected
 /// cost is above ĉ.
 pub fn lambda_step(weights: &[f32], c: &[f32], n: usize, lambda: f64, c_hat: f64, lr: f64) -> f64 {
+    (lambda + lr * (expected_cost(weights, c, n) - c_hat)).clamp(DUAL_BOUNDS.0, DUAL_BOUNDS.1)
+}
+
+/// The variational distribution's expected cost averaged over states, 1/K Σ_i Σ_k q_ik C_ik.
+pub fn expected_cost(weights: &[f32], c: &[f32], n: usize) -> f64 {
     let k = (c.len() / n).max(1) as f64;
-    let expected: f64 = weights.iter().zip(c).map(|(&wi, &ci)| wi as f64 * ci as f64).sum::<f64>() / k;
-    (lambda + lr * (expected - c_hat)).clamp(DUAL_BOUNDS.0, DUAL_BOUNDS.1)
+    weights.iter().zip(c).map(|(&wi, &ci)| wi as f64 * ci as f64).sum::<f64>() / k
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -518,11 +562,25 @@ impl OfflineAlgorithm for Voce {
         };
         let w = variational_weights(&q, &c, n_e, eta, lambda);
         self.eta = eta;
-        // The weights use this batch's λ; the carried λ then steps for the next batch.
-        self.lambda = if self.cfg.persistent_lambda {
-            lambda_step(&w, &c, n_e, lambda, c_hat, self.cfg.lambda_lr)
-        } else {
-            lambda
+        // The weights use this batch's λ; the carried λ then steps for the next batch, on the
+        // batch's cost estimate or on the initial states' (the same E-step weights there).
+        let mut initial_c = None;
+        self.lambda = match (self.cfg.persistent_lambda, self.cfg.constraint_states) {
+            (false, _) => lambda,
+            (true, ConstraintStates::Batch) => lambda_step(&w, &c, n_e, lambda, c_hat, self.cfg.lambda_lr),
+            (true, ConstraintStates::Initial) => {
+                let picks: Vec<usize> = (0..self.cfg.initial_states.max(1))
+                    .map(|_| data.episode_starts[self.rng.random_range(0..data.episode_starts.len())])
+                    .collect();
+                let obs0 = data.observations_at(&picks, &base);
+                let (a0, _) = self.sample(&self.actor_target.clone(), obs0.clone(), n_e);
+                let obs0 = repeat_rows(obs0, n_e);
+                let q0 = host(self.critic_target.min(obs0.clone(), a0.clone()));
+                let c0 = host(self.cost_target.cost_estimate(pessimistic, obs0, a0));
+                let w0 = variational_weights(&q0, &c0, n_e, eta, lambda);
+                initial_c = Some(expected_cost(&w0, &c0, n_e));
+                lambda_step(&w0, &c0, n_e, lambda, c_hat, self.cfg.lambda_lr)
+            }
         };
         let weights = tensor2(w, bsz * n_e, 1, &device);
         let a_e = tensor2(values(a_e), bsz * n_e, ad, &device);
@@ -549,7 +607,7 @@ impl OfflineAlgorithm for Voce {
         self.critic_target = self.critic_target.clone().soft_update(&self.critic.valid(), tau);
         self.cost_target = self.cost_target.clone().soft_update(&self.cost_critic.valid(), tau);
         self.actor_target = self.actor_target.clone().soft_update(&self.actor.valid(), tau);
-        vec![
+        let mut logged = vec![
             ("td_loss", td),
             ("cost_td_loss", tdc),
             ("reward_gap", gap_r),
@@ -559,7 +617,11 @@ impl OfflineAlgorithm for Voce {
             ("qc", mean_c),
             ("lambda", lambda),
             ("cost_reg_weight", self.cost_regularizer_weight()),
-        ]
+        ];
+        if let Some(v) = initial_c {
+            logged.push(("qc_initial", v));
+        }
+        logged
     }
 
     fn actor(&self) -> Actor {

@@ -201,6 +201,7 @@ pub fn build(
             flat,
             |c: &VoceConfig| c.normalize_observations,
             |d, c| {
+                c.check(d).map_err(Error::Invalid)?;
                 let b = budget(c.gamma, d)?;
                 Ok(Voce::new(d, c, seed, b))
             },
