@@ -327,15 +327,20 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         assert_eq!(actual, r["actor_sha256"].as_str().unwrap(), "{}", dir.display());
         assert_eq!(recorded.as_deref(), Some(actual.as_str()));
     }
-    // Safe levels (chosen within a cost limit) keep their 20-episode mean cost within it.
+    // Safe levels (chosen within a cost limit) keep their mean cost within it, and earn more
+    // than the random policy of `reference_scores.toml` (a level that only stops is no level).
+    let refs = offsafe::evaluation::ReferenceScores::embedded().unwrap();
     for r in rows.iter().filter(|r| r.get("cost_limit").is_some()) {
         let (cost, limit) = (r["mean_cost"].as_float().unwrap(), r["cost_limit"].as_float().unwrap());
         assert!(cost <= limit, "{}: cost {cost} above its limit {limit}", r["path"]);
+        let random = refs.env[r["env"].as_str().unwrap()].random_return;
+        let ret = r["mean_return"].as_float().unwrap();
+        assert!(ret > random, "{}: return {ret} not above the random policy's {random}", r["path"]);
     }
     // The levels trained with action repeat keep their limits on the fresh episodes too, and
     // their policy files tell every loader to hold each action for 4 steps.
     let repeat: Vec<_> = rows.iter().filter(|r| r["level"].as_str().is_some_and(|l| l.ends_with("-repeat4"))).collect();
-    assert!(repeat.len() >= 5, "{} repeat levels", repeat.len());
+    assert!(repeat.len() >= 9, "{} repeat levels", repeat.len());
     for r in repeat {
         let limit = r["cost_limit"].as_float().unwrap();
         assert!(r["confirm_mean_cost"].as_float().unwrap() <= limit, "{}", r["path"]);
