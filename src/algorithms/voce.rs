@@ -61,11 +61,11 @@ pub enum CostRegularizer {
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
 pub enum ConstraintStates {
-    /// The batch's states (the released code): an average over the data's state distribution,
-    /// which on φ = 0.2 data is mostly states of trajectories over κ, not the policy's.
+    /// The batch's states (the released code): an average over the data's state distribution.
     Batch,
     /// Dataset initial states, as the paper's Eq. 8 writes the constraint (E over ρ(s0)): the
-    /// discounted cost of an episode started where the policy starts.
+    /// discounted cost of an episode started where the policy starts. On PointGoal1 φ = 0.2 it
+    /// read 6–25 % below the batch's and moved with it (results/offline-safe-pointgoal1-sac-10k.md).
     Initial,
 }
 
