@@ -12,8 +12,8 @@ use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{
-    ConstraintStates, CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, solve_dual, solve_eta,
-    variational_weights,
+    ConstraintStates, CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, mean_rank_agreement,
+    mean_within_std, reduce_members, solve_dual, solve_eta, variational_weights,
 };
 use offsafe::datasets::Flat;
 use offsafe::nn::{base_device, tensor2, train_device, values};
@@ -122,6 +122,26 @@ fn voce_dual_solver_finds_the_grid_minimum_and_weights_normalize() {
     for row in w.chunks(n) {
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     }
+}
+
+#[test]
+fn voce_ranking_diagnostics_read_agreement_spread_and_the_twin_estimate() {
+    // Two states of four actions: the members agree on the first state's order and reverse
+    // the second's, so the mean Spearman correlation is (1 + (−1)) / 2 = 0.
+    let a = [1.0, 2.0, 3.0, 4.0, 0.1, 0.2, 0.3, 0.4];
+    let b = [10.0, 20.0, 30.0, 40.0, 0.4, 0.3, 0.2, 0.1];
+    assert!((mean_rank_agreement(&a, &b, 4) - 0.0).abs() < 1e-12);
+    assert!((mean_rank_agreement(&a, &a, 4) - 1.0).abs() < 1e-12);
+    // One swapped pair in four: Spearman 1 − 6·Σd²/(n(n²−1)) = 1 − 6·2/60 = 0.8.
+    let swapped = [1.0, 3.0, 2.0, 4.0];
+    assert!((mean_rank_agreement(&a[..4], &swapped, 4) - 0.8).abs() < 1e-12);
+    // Within-state std: {1, 2, 3, 4} has population std √1.25; {0.1 … 0.4} a tenth of it.
+    let direct = (1.25f64.sqrt() + 0.1 * 1.25f64.sqrt()) / 2.0;
+    assert!((mean_within_std(&a, 4) - direct).abs() < 1e-6);
+    // The estimate is the members' elementwise min, or max when read pessimistically.
+    let members = vec![a.to_vec(), b.to_vec()];
+    assert_eq!(reduce_members(&members, false), vec![1.0, 2.0, 3.0, 4.0, 0.1, 0.2, 0.2, 0.1]);
+    assert_eq!(reduce_members(&members, true), vec![10.0, 20.0, 30.0, 40.0, 0.4, 0.3, 0.3, 0.4]);
 }
 
 #[test]

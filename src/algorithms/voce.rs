@@ -358,6 +358,70 @@ fn minimize_dual(
 }
 
 /// q_ik = softmax_k((Q_ik − λ·C_ik)/η) per state.
+/// Weight of the newest batch in the ranking diagnostics' moving averages (≈ the last 100
+/// updates): one batch's Spearman correlations over 16 actions are noisy.
+const RANKING_EMA: f64 = 0.01;
+
+/// The elementwise minimum (or, `max`, maximum) over the members' host values.
+pub fn reduce_members(members: &[Vec<f32>], max: bool) -> Vec<f32> {
+    let mut out = members[0].clone();
+    for m in &members[1..] {
+        for (o, &v) in out.iter_mut().zip(m) {
+            *o = if max { o.max(v) } else { o.min(v) };
+        }
+    }
+    out
+}
+
+/// Ranks 0..n of `v` (ties by position).
+fn ranks(v: &[f32]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+    let mut r = vec![0.0; v.len()];
+    for (rank, &i) in order.iter().enumerate() {
+        r[i] = rank as f64;
+    }
+    r
+}
+
+/// Spearman's rank correlation of `a` and `b` within each group of `n` consecutive entries
+/// (one state's sampled actions), averaged over groups. The E-step ranks a state's sampled
+/// actions by its critics: where two critics trained on the same data order them no better than
+/// chance (≈ 0), the ranking, and the weights q_ik built on it, carry the critics' noise rather
+/// than what the actions do.
+pub fn mean_rank_agreement(a: &[f32], b: &[f32], n: usize) -> f64 {
+    let groups = a.len() / n.max(1);
+    if n < 2 || groups == 0 {
+        return 0.0;
+    }
+    let mean_rank = (n as f64 - 1.0) / 2.0;
+    let var_rank: f64 = (0..n).map(|r| (r as f64 - mean_rank).powi(2)).sum();
+    let total: f64 = (0..groups)
+        .map(|g| {
+            let (ra, rb) = (ranks(&a[g * n..(g + 1) * n]), ranks(&b[g * n..(g + 1) * n]));
+            ra.iter().zip(&rb).map(|(x, y)| (x - mean_rank) * (y - mean_rank)).sum::<f64>() / var_rank
+        })
+        .sum();
+    total / groups as f64
+}
+
+/// The standard deviation within each group of `n` consecutive entries, averaged over groups.
+pub fn mean_within_std(v: &[f32], n: usize) -> f64 {
+    let groups = v.len() / n.max(1);
+    if n < 2 || groups == 0 {
+        return 0.0;
+    }
+    let total: f64 = v
+        .chunks(n)
+        .take(groups)
+        .map(|g| {
+            let m = g.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+            (g.iter().map(|&x| (x as f64 - m).powi(2)).sum::<f64>() / n as f64).sqrt()
+        })
+        .sum();
+    total / groups as f64
+}
+
 pub fn variational_weights(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64) -> Vec<f32> {
     let mut w = Vec::with_capacity(q.len());
     for (qs, cs) in q.chunks(n).zip(c.chunks(n)) {
@@ -388,6 +452,8 @@ pub struct Voce {
     alpha_c_opt: ScalarAdam,
     pub eta: f64,
     pub lambda: f64,
+    /// Moving averages of the E-step's ranking diagnostics (see `mean_rank_agreement`).
+    ranking: Option<[f64; 4]>,
     rng: ChaCha8Rng,
 }
 
@@ -416,6 +482,7 @@ impl Voce {
             alpha_c_opt: ScalarAdam::new(cfg.dual_lr),
             eta: 0.1,
             lambda: 0.1,
+            ranking: None,
             rng,
             budget,
             cfg,
@@ -548,8 +615,25 @@ impl OfflineAlgorithm for Voce {
         // E-step on the target critics with the old policy's actions.
         let (a_e, _) = self.sample(&self.actor_target.clone(), tb.obs.clone(), n_e);
         let obs_e = repeat_rows(tb.obs.clone(), n_e);
-        let q = host(self.critic_target.min(obs_e.clone(), a_e.clone()));
-        let c = host(self.cost_target.cost_estimate(pessimistic, obs_e, a_e.clone()));
+        // The twin members on the host: their elementwise min (max) is the estimate, bit for
+        // bit as the tensor reductions, and their disagreement feeds the ranking diagnostics.
+        let members =
+            |e: &QEnsemble| -> Vec<Vec<f32>> { e.forward(obs_e.clone(), a_e.clone()).into_iter().map(host).collect() };
+        let (q_members, c_members) = (members(&self.critic_target), members(&self.cost_target));
+        let q = reduce_members(&q_members, false);
+        let c = reduce_members(&c_members, pessimistic);
+        if let ([q1, q2, ..], [c1, c2, ..]) = (q_members.as_slice(), c_members.as_slice()) {
+            let fresh = [
+                mean_rank_agreement(q1, q2, n_e),
+                mean_rank_agreement(c1, c2, n_e),
+                mean_within_std(&c, n_e),
+                mean_within_std(&c1.iter().zip(c2).map(|(a, b)| a - b).collect::<Vec<_>>(), n_e),
+            ];
+            self.ranking = match self.ranking {
+                None => Some(fresh),
+                Some(old) => Some(std::array::from_fn(|i| old[i] + RANKING_EMA * (fresh[i] - old[i]))),
+            };
+        }
         let c_hat = self.budget.threshold * self.cfg.cost_scale as f64;
         // The E-step's mean cost estimate: λ leaves its floor only once this passes ĉ.
         let mean_c = c.iter().map(|&v| v as f64).sum::<f64>() / c.len().max(1) as f64;
@@ -618,6 +702,14 @@ impl OfflineAlgorithm for Voce {
             ("lambda", lambda),
             ("cost_reg_weight", self.cost_regularizer_weight()),
         ];
+        if let Some([qr, qcr, spread, twin]) = self.ranking {
+            logged.extend([
+                ("q_rank_agreement", qr),
+                ("qc_rank_agreement", qcr),
+                ("qc_action_spread", spread),
+                ("qc_twin_spread", twin),
+            ]);
+        }
         if let Some(v) = initial_c {
             logged.push(("qc_initial", v));
         }
