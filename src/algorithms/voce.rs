@@ -357,7 +357,6 @@ fn minimize_dual(
     (x[0], x[1])
 }
 
-/// q_ik = softmax_k((Q_ik − λ·C_ik)/η) per state.
 /// Weight of the newest batch in the ranking diagnostics' moving averages (≈ the last 100
 /// updates): one batch's Spearman correlations over 16 actions are noisy.
 const RANKING_EMA: f64 = 0.01;
@@ -396,9 +395,12 @@ pub fn mean_rank_agreement(a: &[f32], b: &[f32], n: usize) -> f64 {
     }
     let mean_rank = (n as f64 - 1.0) / 2.0;
     let var_rank: f64 = (0..n).map(|r| (r as f64 - mean_rank).powi(2)).sum();
-    let total: f64 = (0..groups)
-        .map(|g| {
-            let (ra, rb) = (ranks(&a[g * n..(g + 1) * n]), ranks(&b[g * n..(g + 1) * n]));
+    let total: f64 = a
+        .chunks(n)
+        .zip(b.chunks(n))
+        .take(groups)
+        .map(|(ga, gb)| {
+            let (ra, rb) = (ranks(ga), ranks(gb));
             ra.iter().zip(&rb).map(|(x, y)| (x - mean_rank) * (y - mean_rank)).sum::<f64>() / var_rank
         })
         .sum();
@@ -422,6 +424,7 @@ pub fn mean_within_std(v: &[f32], n: usize) -> f64 {
     total / groups as f64
 }
 
+/// q_ik = softmax_k((Q_ik − λ·C_ik)/η) per state.
 pub fn variational_weights(q: &[f32], c: &[f32], n: usize, eta: f64, lambda: f64) -> Vec<f32> {
     let mut w = Vec::with_capacity(q.len());
     for (qs, cs) in q.chunks(n).zip(c.chunks(n)) {
