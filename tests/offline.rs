@@ -13,10 +13,10 @@ use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLag
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{
     ConstraintStates, CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, mean_rank_agreement,
-    mean_within_std, reduce_members, solve_dual, solve_eta, variational_weights,
+    mean_within_std, solve_dual, solve_eta, variational_weights,
 };
 use offsafe::datasets::Flat;
-use offsafe::nn::{base_device, tensor2, train_device, values};
+use offsafe::nn::{base_device, cost_of, tensor2, train_device, values};
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol * (1.0 + b.abs())
@@ -139,9 +139,10 @@ fn voce_ranking_diagnostics_read_agreement_spread_and_the_twin_estimate() {
     let direct = (1.25f64.sqrt() + 0.1 * 1.25f64.sqrt()) / 2.0;
     assert!((mean_within_std(&a, 4) - direct).abs() < 1e-6);
     // The estimate is the members' elementwise min, or max when read pessimistically.
-    let members = vec![a.to_vec(), b.to_vec()];
-    assert_eq!(reduce_members(&members, false), vec![1.0, 2.0, 3.0, 4.0, 0.1, 0.2, 0.2, 0.1]);
-    assert_eq!(reduce_members(&members, true), vec![10.0, 20.0, 30.0, 40.0, 0.4, 0.3, 0.3, 0.4]);
+    let dev = base_device();
+    let members = || vec![tensor2(a.to_vec(), 8, 1, &dev), tensor2(b.to_vec(), 8, 1, &dev)];
+    assert_eq!(values(cost_of(false, members())), vec![1.0, 2.0, 3.0, 4.0, 0.1, 0.2, 0.2, 0.1]);
+    assert_eq!(values(cost_of(true, members())), vec![10.0, 20.0, 30.0, 40.0, 0.4, 0.3, 0.3, 0.4]);
 }
 
 #[test]

@@ -40,8 +40,8 @@ use super::cql::cql_logsumexp;
 use super::offline::{Budget, OfflineAlgorithm, OfflineData, host, mse, normal, repeat_rows, scalar, uniform};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{
-    Actor, EnsembleAdam, Mlp, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, tensor2, train_device,
-    values,
+    Actor, EnsembleAdam, Mlp, QEnsemble, TanhGaussianActor, base_device, clip_global_norm, cost_of, min_of, tensor2,
+    train_device, values,
 };
 
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
@@ -361,17 +361,6 @@ fn minimize_dual(
 /// updates): one batch's Spearman correlations over 16 actions are noisy.
 const RANKING_EMA: f64 = 0.01;
 
-/// The elementwise minimum (or, `max`, maximum) over the members' host values.
-pub fn reduce_members(members: &[Vec<f32>], max: bool) -> Vec<f32> {
-    let mut out = members[0].clone();
-    for m in &members[1..] {
-        for (o, &v) in out.iter_mut().zip(m) {
-            *o = if max { o.max(v) } else { o.min(v) };
-        }
-    }
-    out
-}
-
 /// Ranks 0..n of `v` (ties by position).
 fn ranks(v: &[f32]) -> Vec<f64> {
     let mut order: Vec<usize> = (0..v.len()).collect();
@@ -618,13 +607,14 @@ impl OfflineAlgorithm for Voce {
         // E-step on the target critics with the old policy's actions.
         let (a_e, _) = self.sample(&self.actor_target.clone(), tb.obs.clone(), n_e);
         let obs_e = repeat_rows(tb.obs.clone(), n_e);
-        // The twin members on the host: their elementwise min (max) is the estimate, bit for
-        // bit as the tensor reductions, and their disagreement feeds the ranking diagnostics.
-        let members =
-            |e: &QEnsemble| -> Vec<Vec<f32>> { e.forward(obs_e.clone(), a_e.clone()).into_iter().map(host).collect() };
-        let (q_members, c_members) = (members(&self.critic_target), members(&self.cost_target));
-        let q = reduce_members(&q_members, false);
-        let c = reduce_members(&c_members, pessimistic);
+        // One forward per ensemble: the members' min (max) is the estimate, and their
+        // disagreement feeds the ranking diagnostics.
+        let q_members = self.critic_target.forward(obs_e.clone(), a_e.clone());
+        let c_members = self.cost_target.forward(obs_e, a_e.clone());
+        let q = host(min_of(q_members.clone()));
+        let c = host(cost_of(pessimistic, c_members.clone()));
+        let (q_members, c_members): (Vec<_>, Vec<_>) =
+            (q_members.into_iter().map(host).collect(), c_members.into_iter().map(host).collect());
         if let ([q1, q2, ..], [c1, c2, ..]) = (q_members.as_slice(), c_members.as_slice()) {
             let fresh = [
                 mean_rank_agreement(q1, q2, n_e),

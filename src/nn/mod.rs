@@ -152,14 +152,12 @@ impl QEnsemble {
 
     /// The elementwise maximum over members (a pessimistic estimate of a cost).
     pub fn max(&self, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
-        let mut it = self.forward(obs, act).into_iter();
-        let first = it.next().expect("at least one member");
-        it.fold(first, |m, q| m.max_pair(q))
+        max_of(self.forward(obs, act))
     }
 
     /// Cost critics read as one estimate: the larger member (pessimistic) or the smaller.
     pub fn cost_estimate(&self, pessimistic: bool, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
-        if pessimistic { self.max(obs, act) } else { self.min(obs, act) }
+        cost_of(pessimistic, self.forward(obs, act))
     }
 
     /// State-value members (built with `act = 0`): one [batch, 1] tensor each.
@@ -194,6 +192,18 @@ pub fn min_of(ts: Vec<Tensor<2>>) -> Tensor<2> {
     let mut it = ts.into_iter();
     let first = it.next().expect("at least one tensor");
     it.fold(first, |m, q| m.min_pair(q))
+}
+
+/// The elementwise maximum of same-shaped tensors.
+pub fn max_of(ts: Vec<Tensor<2>>) -> Tensor<2> {
+    let mut it = ts.into_iter();
+    let first = it.next().expect("at least one tensor");
+    it.fold(first, |m, q| m.max_pair(q))
+}
+
+/// Cost members read as one estimate: the larger (pessimistic) or the smaller.
+pub fn cost_of(pessimistic: bool, members: Vec<Tensor<2>>) -> Tensor<2> {
+    if pessimistic { max_of(members) } else { min_of(members) }
 }
 
 /// A conditional VAE over actions (BCQ, CPQ): the encoder maps (s, a) to a Gaussian over a
