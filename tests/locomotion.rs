@@ -103,6 +103,39 @@ fn robots_dropped_from_rest_settle() {
 }
 
 #[test]
+fn ant_mostly_survives_random_actions_without_contact_warm_start() {
+    // MuJoCo's Ant rarely jumps out of its healthy height under uniform random actions (D4RL's
+    // random reference, −325.6, is ≈ 1000 steps of 1 − ctrl cost); Rapier's contact warm start
+    // launched ours above z = 1 within a few hundred steps. Mean episode length over 20 random
+    // episodes, with the shipped definition and with the warm start put back.
+    const EPISODES: u64 = 20;
+    let mean_length = |def: offsafe::envs::defs::LocomotionDef| {
+        let mut e = LocomotionEnv::new(def, EnvOptions::default()).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut total = 0;
+        for ep in 0..EPISODES {
+            e.reset(Some(ep));
+            loop {
+                let a: Vec<f32> = (0..8).map(|_| rng.random_range(-1.0..1.0)).collect();
+                total += 1;
+                let s = e.step(&a).unwrap();
+                if s.terminated || s.truncated {
+                    break;
+                }
+            }
+        }
+        total as f64 / EPISODES as f64
+    };
+    let shipped = registry().locomotion.iter().find(|l| l.name == "Ant").unwrap().clone();
+    assert_eq!(shipped.contact_warmstart, Some(0.0));
+    let warm = offsafe::envs::defs::LocomotionDef { contact_warmstart: None, ..shipped.clone() };
+    let (cold_len, warm_len) = (mean_length(shipped), mean_length(warm));
+    // Over 4 × 100 episodes: 593–718 steps without, 280–333 with; 20 episodes read 423 / 284 here.
+    assert!(cold_len > 350.0, "random Ant episodes last {cold_len} steps on average");
+    assert!(warm_len < 0.75 * cold_len, "with warm start {warm_len}, without {cold_len}");
+}
+
+#[test]
 fn hopper_terminates_when_it_falls() {
     let mut e = env("Hopper");
     e.reset(Some(0));

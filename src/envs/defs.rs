@@ -602,6 +602,10 @@ pub struct LocomotionDef {
     pub root_z_ref: f64,
     /// Solver iterations per physics step (Rapier's default is 4).
     pub solver_iterations: Option<usize>,
+    /// Fraction of last step's contact impulses the solver starts from (Rapier's
+    /// `warmstart_coefficient`, default 1). Ant sets 0: warm-started impulses from a foot that
+    /// slapped the floor last step re-push it this step, launching the light torso.
+    pub contact_warmstart: Option<f64>,
     /// Observed velocities are clipped to ±this (gymnasium's Hopper and Walker2d: 10).
     pub velocity_clip: Option<f64>,
     /// Actuated joint names in action order (default: body order).
@@ -648,6 +652,11 @@ impl LocomotionDef {
         }
         non_negative(src, "friction", self.friction)?;
         non_negative(src, "floor_friction", self.floor_friction)?;
+        if let Some(w) = self.contact_warmstart
+            && !(0.0..=1.0).contains(&w)
+        {
+            return Err(Error::definition(src, format!("`contact_warmstart` = {w}: expected a number in [0, 1]")));
+        }
         non_negative(src, "cost.threshold", self.cost.threshold)?;
         non_negative(src, "reset.position_noise", self.reset.position_noise)?;
         non_negative(src, "reset.velocity_noise", self.reset.velocity_noise)?;

@@ -55,6 +55,9 @@ impl Articulated {
         if let Some(n) = def.solver_iterations {
             world.integration_parameters.num_solver_iterations = n.max(1);
         }
+        if let Some(w) = def.contact_warmstart {
+            world.integration_parameters.warmstart_coefficient = w as f32;
+        }
         if def.root != RootKind::Horizontal {
             world.insert(
                 RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -0.5)),
