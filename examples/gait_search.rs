@@ -2,8 +2,10 @@
 //! frequency, per-joint amplitudes, phases and offsets of the open-loop sine gait.
 //!
 //! `cargo run --release --example gait_search -- HalfCheetah 150 1.0 dx` scores candidates by
-//! forward distance in 300 steps (seeds 0 and 1); without the 4th argument the score is time
-//! upright plus a little distance (used for Hopper and Walker2d). Prints each new best.
+//! forward distance in 300 steps (seeds 0 and 1); with `return` instead of `dx`, by the return of
+//! whole episodes (seeds 0 and 1; used for Ant, whose control cost outweighs a short sprint);
+//! without the 4th argument the score is time upright plus a little distance (used for Hopper and
+//! Walker2d). Prints each new best.
 
 use offsafe::envs::Env;
 use offsafe::envs::locomotion::EnvOptions;
@@ -13,10 +15,12 @@ use rand::{Rng, SeedableRng};
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 4 {
-        eprintln!("usage: gait_search ID ITERATIONS MAX_AMPLITUDE [dx]");
+        eprintln!("usage: gait_search ID ITERATIONS MAX_AMPLITUDE [dx|return]");
         std::process::exit(2);
     }
-    let (id, distance_only) = (&args[1], args.len() > 4);
+    let id = &args[1];
+    let (distance_only, whole_return) =
+        (args.get(4).is_some_and(|a| a == "dx"), args.get(4).is_some_and(|a| a == "return"));
     let iterations: usize = args[2].parse().expect("ITERATIONS is a number");
     let max_amplitude: f64 = args[3].parse().expect("MAX_AMPLITUDE is a number");
     let mut env = match offsafe::registry().make_locomotion(id, EnvOptions::default()) {
@@ -41,17 +45,25 @@ fn main() {
             let mut obs = env.reset(Some(seed));
             policy.reset(seed);
             let x0 = env.sim().expect("reset").root_position().x;
-            let mut alive = 0;
-            for _ in 0..300 {
+            let (mut alive, mut episode_return) = (0, 0.0);
+            let horizon = if whole_return { env.spec().max_episode_steps } else { 300 };
+            for _ in 0..horizon {
                 let s = env.step(&policy.act(&env, &obs)).expect("valid action");
                 alive += 1;
+                episode_return += s.reward;
                 obs = s.observation;
-                if s.terminated {
+                if s.terminated || s.truncated {
                     break;
                 }
             }
             let dx = (env.sim().expect("reset").root_position().x - x0) as f64;
-            score += if distance_only { dx } else { alive as f64 * 0.01 + 0.2 * dx };
+            score += if whole_return {
+                episode_return
+            } else if distance_only {
+                dx
+            } else {
+                alive as f64 * 0.01 + 0.2 * dx
+            };
         }
         if score > best {
             best = score;
