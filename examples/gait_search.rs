@@ -12,6 +12,17 @@ use offsafe::envs::locomotion::EnvOptions;
 use offsafe::policies::{Policy, gait::GaitPolicy};
 use rand::{Rng, SeedableRng};
 
+/// What a candidate gait is scored by.
+#[derive(Clone, Copy, PartialEq)]
+enum Score {
+    /// Time upright plus a little distance, in 300 steps.
+    Upright,
+    /// Forward distance in 300 steps.
+    Distance,
+    /// Return of whole episodes.
+    Return,
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 4 {
@@ -19,8 +30,15 @@ fn main() {
         std::process::exit(2);
     }
     let id = &args[1];
-    let (distance_only, whole_return) =
-        (args.get(4).is_some_and(|a| a == "dx"), args.get(4).is_some_and(|a| a == "return"));
+    let score_by = match args.get(4).map(String::as_str) {
+        None => Score::Upright,
+        Some("dx") => Score::Distance,
+        Some("return") => Score::Return,
+        Some(other) => {
+            eprintln!("error: unknown score `{other}`; expected `dx`, `return`, or nothing (time upright)");
+            std::process::exit(2);
+        }
+    };
     let iterations: usize = args[2].parse().expect("ITERATIONS is a number");
     let max_amplitude: f64 = args[3].parse().expect("MAX_AMPLITUDE is a number");
     let mut env = match offsafe::registry().make_locomotion(id, EnvOptions::default()) {
@@ -46,7 +64,7 @@ fn main() {
             policy.reset(seed);
             let x0 = env.sim().expect("reset").root_position().x;
             let (mut alive, mut episode_return) = (0, 0.0);
-            let horizon = if whole_return { env.spec().max_episode_steps } else { 300 };
+            let horizon = if score_by == Score::Return { env.spec().max_episode_steps } else { 300 };
             for _ in 0..horizon {
                 let s = env.step(&policy.act(&env, &obs)).expect("valid action");
                 alive += 1;
@@ -57,12 +75,10 @@ fn main() {
                 }
             }
             let dx = (env.sim().expect("reset").root_position().x - x0) as f64;
-            score += if whole_return {
-                episode_return
-            } else if distance_only {
-                dx
-            } else {
-                alive as f64 * 0.01 + 0.2 * dx
+            score += match score_by {
+                Score::Return => episode_return,
+                Score::Distance => dx,
+                Score::Upright => alive as f64 * 0.01 + 0.2 * dx,
             };
         }
         if score > best {
