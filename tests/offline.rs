@@ -5,7 +5,7 @@ use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
-use offsafe::algorithms::cpq::{Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
+use offsafe::algorithms::cpq::{AlphaForm, Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
 use offsafe::algorithms::cpql::{Cpql, CpqlConfig, peng_q_lambda};
 use offsafe::algorithms::cql::{Cql, CqlConfig, cql_logsumexp};
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
@@ -668,6 +668,41 @@ fn cpq_ood_push_up_and_actor_objective_match_hand_computed_values_and_gradients(
         let dqc = qc.grad(&grads).map(values).unwrap_or(vec![0.0, 0.0]);
         assert_eq!(dqc, want_dqc.to_vec(), "descend {descend}: ∂/∂Q_c");
     }
+}
+
+/// CPQ's OOD weight α: the log form (OSRL @ 03a4586) starts at α = 1 and steps log α by
+/// η·α·(ĉ_ood − q_ood) within [−5, 5]; the bounded form (OSRL's first release) starts at α = 0
+/// and steps α by η·(ĉ_ood − q_ood) within [0, α_max]. Hand-computed with η = 0.1, ĉ_ood = 6.
+#[test]
+fn cpq_alpha_forms_step_as_hand_computed() {
+    let (lr, c_ood, max) = (0.1, 6.0, 0.2);
+    let log = AlphaForm::Log;
+    assert_eq!(log.weight(log.initial()), 1.0);
+    // q_ood = 4 is under ĉ_ood: log α = 0 + 0.1·1·2 = 0.2 (α = e^0.2), then the next step
+    // is 0.2 + 0.1·e^0.2·2 (α read in f32, as the push-up's weight).
+    let p1 = log.step(log.initial(), lr, c_ood, 4.0, max);
+    assert!(close(p1, 0.2, 1e-12), "{p1}");
+    let p2 = log.step(p1, lr, c_ood, 4.0, max);
+    assert!(close(p2, 0.2 + 0.2 * 0.2f64.exp(), 1e-6), "{p2}");
+    // Far over ĉ_ood, log α stops at −5; far under, at 5 (α ≈ 148); α_max plays no part.
+    assert_eq!(log.step(0.0, lr, c_ood, 1000.0, max), -5.0);
+    assert_eq!(log.step(4.9, lr, c_ood, -1000.0, max), 5.0);
+    let bounded = AlphaForm::Bounded;
+    assert_eq!(bounded.weight(bounded.initial()), 0.0);
+    // α = 0 + 0.1·(6 − 5.5) = 0.05, then 0.05 + 0.1·(6 − 5.5) = 0.1; q_ood over ĉ_ood lowers it
+    // back toward 0 and no further; under it, α stops at α_max.
+    let a1 = bounded.step(bounded.initial(), lr, c_ood, 5.5, max);
+    assert!(close(a1, 0.05, 1e-12), "{a1}");
+    assert!(close(bounded.step(a1, lr, c_ood, 5.5, max), 0.1, 1e-12));
+    assert!(close(bounded.step(a1, lr, c_ood, 6.2, max), 0.03, 1e-12));
+    assert_eq!(bounded.step(a1, lr, c_ood, 7.0, max), 0.0);
+    assert_eq!(bounded.step(a1, lr, c_ood, 0.0, max), 0.2);
+    assert_eq!(bounded.weight(0.2), 0.2);
+    // The config names the form in lowercase; an unknown one is an error that lists both.
+    let cfg: CpqConfig = toml::from_str("alpha_form = \"bounded\"\nalpha_max = 0.5").unwrap();
+    assert_eq!((cfg.alpha_form, cfg.alpha_max), (AlphaForm::Bounded, 0.5));
+    let err = toml::from_str::<CpqConfig>("alpha_form = \"linear\"").unwrap_err().to_string();
+    assert!(err.contains("log") && err.contains("bounded"), "{err}");
 }
 
 /// Every shipped hyperparameter file in `datasets/configs/` parses into its algorithm's config

@@ -8,7 +8,10 @@
 //!   y_c = c + γ(1 − d)·Q̄_c(s', a')
 //!   OOD: a_k ~ π(·|s); flag KL(q(z|s, a_k)) ≥ its 0.75-quantile over the batch;
 //!        q_ood = mean_k 1[OOD]·Q_c(s, a_k);   L_Qc = mean (Q_c − y_c)² − α·(q_ood − ĉ_ood)
-//!        log α ← clip(log α + η_α·α·(ĉ_ood − q_ood), −5, 5),  ĉ_ood = 1.5·ĉ
+//!        log α ← clip(log α + η_α·α·(ĉ_ood − q_ood), −5, 5),  ĉ_ood = 1.5·ĉ   (log α from 0)
+//!        or, `alpha_form = "bounded"` (OSRL's first release): α ← clip(α + η_α·(ĉ_ood − q_ood),
+//!        0, alpha_max = 0.2), from α = 0: the push-up starts off and never weighs more than 0.2,
+//!        where the log form starts at α = 1 and may reach e⁵ ≈ 148
 //!   L_π = −mean 1[Q_c(s, ã) ≤ ĉ]·Q(s, ã),  ã ~ π(·|s) reparameterized
 //!         (+ `bc_weight`·mean(−log π(a|s)) on data actions, an option outside CPQ, default off)
 //! Chosen (spec quirk fixed): q_ood comes from the online cost critic with its gradient, so the
@@ -59,6 +62,11 @@ pub struct CpqConfig {
     pub ood_quantile: f64,
     pub beta_kl: f32,
     pub faithful_osrl: bool,
+    /// How α, the push-up's weight, moves: `log` (OSRL @ 03a4586, the spec) or `bounded` (OSRL's
+    /// first release, liuzuxin/OSRL @ 039f775: α itself from 0, clipped to [0, `alpha_max`]).
+    pub alpha_form: AlphaForm,
+    /// The ceiling of α in the `bounded` form (OSRL's first release: 0.2).
+    pub alpha_max: f64,
     /// q_ood averages the flagged actions only (OSRL: all samples, unflagged as 0).
     pub ood_over_flagged: bool,
     /// The push-up stops at ĉ_ood on each flagged action (OSRL and default: linear, unbounded).
@@ -92,6 +100,8 @@ impl Default for CpqConfig {
             ood_quantile: 0.75,
             beta_kl: 0.5,
             faithful_osrl: false,
+            alpha_form: AlphaForm::Log,
+            alpha_max: 0.2,
             ood_over_flagged: true,
             ood_hinge: false,
             unsafe_descends_cost: true,
@@ -100,6 +110,36 @@ impl Default for CpqConfig {
             cost_scale: 1.0,
             done_on_timeout: false,
             normalize_observations: false,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum AlphaForm {
+    Log,
+    Bounded,
+}
+
+impl AlphaForm {
+    /// The parameter a run starts from: log α = 0 (α = 1) in the log form, α = 0 in the bounded.
+    pub fn initial(self) -> f64 {
+        0.0
+    }
+    /// α from the stored parameter (log α, or α itself).
+    pub fn weight(self, param: f64) -> f64 {
+        match self {
+            AlphaForm::Log => param.exp(),
+            AlphaForm::Bounded => param,
+        }
+    }
+    /// One step of the parameter given the batch's q_ood: log α by η·α·(ĉ_ood − q_ood) within
+    /// [−5, 5], or α by η·(ĉ_ood − q_ood) within [0, α_max]. Both raise α while q_ood < ĉ_ood.
+    pub fn step(self, param: f64, lr: f64, c_ood: f64, q_ood: f64, alpha_max: f64) -> f64 {
+        match self {
+            // α as the update reads it, in f32 (as the push-up's weight and OSRL's torch).
+            AlphaForm::Log => (param + lr * (param.exp() as f32) as f64 * (c_ood - q_ood)).clamp(-5.0, 5.0),
+            AlphaForm::Bounded => (param + lr * (c_ood - q_ood)).clamp(0.0, alpha_max),
         }
     }
 }
@@ -117,7 +157,8 @@ pub struct Cpq {
     vae_opt: ModuleOptimizer,
     critic_opt: EnsembleAdam,
     cost_opt: ModuleOptimizer,
-    pub log_alpha: f64,
+    /// The OOD push-up's weight as `alpha_form` stores it: log α, or α itself.
+    pub alpha_param: f64,
     rng: ChaCha8Rng,
 }
 
@@ -171,7 +212,7 @@ impl Cpq {
             vae_opt: adam(),
             critic_opt: EnsembleAdam::new(),
             cost_opt: adam(),
-            log_alpha: 0.0,
+            alpha_param: cfg.alpha_form.initial(),
             rng,
             budget,
             cfg,
@@ -219,7 +260,7 @@ impl OfflineAlgorithm for Cpq {
         let cut = quantile(&kl, self.cfg.ood_quantile);
         let ood: Vec<f32> = kl.iter().map(|&k| if k >= cut { 1.0 } else { 0.0 }).collect();
         let c_ood = self.cfg.qc_scalar as f32 * thr;
-        let alpha = self.log_alpha.exp() as f32;
+        let alpha = self.cfg.alpha_form.weight(self.alpha_param) as f32;
         let qcs = self.cost_critic.forward(b.obs.clone(), b.actions.clone());
         let mut loss = sum_mse(qcs, &yc);
         let q_ood_value = if self.cfg.faithful_osrl {
@@ -237,8 +278,8 @@ impl OfflineAlgorithm for Cpq {
         };
         let cost_loss = scalar(loss.clone());
         self.cost_critic = descend(&mut self.cost_opt, self.cfg.critic_lr, self.cost_critic.clone(), loss, None);
-        self.log_alpha =
-            (self.log_alpha + self.cfg.alpha_lr * alpha as f64 * (c_ood as f64 - q_ood_value)).clamp(-5.0, 5.0);
+        let (form, lr, max) = (self.cfg.alpha_form, self.cfg.alpha_lr, self.cfg.alpha_max);
+        self.alpha_param = form.step(self.alpha_param, lr, c_ood as f64, q_ood_value, max);
 
         // Actor: maximize Q where the cost estimate is within ĉ (and descend Q_c elsewhere).
         let (a_new, _) = self.actor.sample(b.obs.clone(), normal(&mut self.rng, bsz, ad, &device));

@@ -174,6 +174,12 @@ pub fn build(
             flat,
             |c: &CpqConfig| c.normalize_observations,
             |d, c| {
+                if !(c.alpha_max.is_finite() && c.alpha_max >= 0.0) {
+                    return Err(Error::Invalid(format!(
+                        "cpq: alpha_max = {} must be a finite number ≥ 0",
+                        c.alpha_max
+                    )));
+                }
                 let b = budget(c.gamma, d)?;
                 Ok(Cpq::new(d, c, seed, b))
             },
