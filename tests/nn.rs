@@ -340,6 +340,60 @@ fn the_multiplier_waits_for_lambda_start() {
     assert!(moving.last().unwrap() < &1.0, "{moving:?}");
 }
 
+/// `cost_limit_start` anneals the limit λ tracks: from the start value at `lambda_start`
+/// linearly to `cost_limit` over `cost_limit_anneal_steps`, then held; without it the limit is
+/// `cost_limit` throughout. An anneal without a limit or over no steps is refused with a reason.
+#[test]
+fn the_cost_limit_anneals_linearly_from_its_start() {
+    let cfg = SacConfig {
+        cost_limit: Some(80.0),
+        cost_limit_start: Some(400.0),
+        cost_limit_anneal_steps: 100_000,
+        lambda_start: 50_000,
+        ..SacConfig::default()
+    };
+    let at = |s| cfg.limit_at(s).unwrap();
+    assert_eq!(at(0), 400.0, "before λ moves the limit is the start");
+    assert_eq!(at(50_000), 400.0);
+    assert_eq!(at(75_000), 320.0, "a quarter of the way: 400 − 0.25·320");
+    assert_eq!(at(100_000), 240.0);
+    assert_eq!(at(150_000), 80.0);
+    assert_eq!(at(1_000_000), 80.0, "held at cost_limit after the anneal");
+    assert_eq!(SacConfig { cost_limit: Some(80.0), ..SacConfig::default() }.limit_at(123), Some(80.0));
+    assert_eq!(SacConfig::default().limit_at(0), None, "plain SAC has no limit");
+    // Under a limit annealed from far above every episode's cost, λ falls from its start
+    // as it does under that loose limit; a fixed tight limit makes it rise.
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let run = |cfg: SacConfig| {
+        let cfg = SacConfig {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            learning_starts: 100,
+            eval_every: 200,
+            eval_episodes: 1,
+            lambda_init: 1.0,
+            ..cfg
+        };
+        sac::train(&make, cfg, 600, 0, None, false, "PointToTarget").map(|r| r.curve.last().unwrap().lambda)
+    };
+    let annealed = SacConfig {
+        cost_limit: Some(0.0),
+        cost_limit_start: Some(1e6),
+        cost_limit_anneal_steps: 1_000_000,
+        ..SacConfig::default()
+    };
+    assert!(run(annealed).unwrap() < 1.0);
+    assert!(run(SacConfig { cost_limit: Some(0.0), ..SacConfig::default() }).unwrap() >= 1.0);
+    let err = run(SacConfig { cost_limit_start: Some(400.0), cost_limit_anneal_steps: 10, ..SacConfig::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--cost-limit"), "{err}");
+    let err = run(SacConfig { cost_limit: Some(80.0), cost_limit_start: Some(400.0), ..SacConfig::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("cost_limit_anneal_steps"), "{err}");
+}
+
 /// Episodes that start inside a hazard (`hazard_start_prob`) do not move λ: their cost is the
 /// start's, not the policy's. With every episode started there λ keeps its start; with none it
 /// falls under a loose limit. An env without hazards is refused with a reason.

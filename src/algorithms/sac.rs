@@ -71,6 +71,12 @@ pub struct SacConfig {
     /// λ that makes the expert's cost outweigh its return (PointGoal1: λ ≳ 27/60) makes stopping
     /// optimal; a ceiling keeps the cost term from outweighing the reward entirely.
     pub lambda_max: Option<f64>,
+    /// SAC-Lag: anneal the limit the multiplier tracks, as DSRL's TRPO-Lagrangian experts did
+    /// (CarButton1 200 → 10, spec §11.4): from this value at `lambda_start`, linearly down to
+    /// `cost_limit` over `cost_limit_anneal_steps` env steps, so λ rises only as fast as the
+    /// limit falls instead of jumping to where stopping pays. None: the limit from the start.
+    pub cost_limit_start: Option<f64>,
+    pub cost_limit_anneal_steps: u64,
     /// SAC-Lag reads its twin cost critics pessimistically (the larger estimate, in the target
     /// and the actor); false takes the smaller, as for rewards, which is optimistic about cost.
     pub pessimistic_cost: bool,
@@ -141,6 +147,8 @@ impl Default for SacConfig {
             pid: None,
             lambda_start: 0,
             lambda_max: None,
+            cost_limit_start: None,
+            cost_limit_anneal_steps: 0,
             pessimistic_cost: true,
             concurrent_actor: false,
             normalize_observations: false,
@@ -151,6 +159,19 @@ impl Default for SacConfig {
             hazard_start_prob: 0.0,
             action_repeat: 1,
         }
+    }
+}
+
+impl SacConfig {
+    /// The cost limit λ tracks at env step `step`: `cost_limit`, or with `cost_limit_start` the
+    /// linear anneal from it (at `lambda_start`) to `cost_limit` (`cost_limit_anneal_steps` later).
+    pub fn limit_at(&self, step: u64) -> Option<f64> {
+        let end = self.cost_limit?;
+        let Some(start) = self.cost_limit_start else {
+            return Some(end);
+        };
+        let done = step.saturating_sub(self.lambda_start) as f64 / self.cost_limit_anneal_steps.max(1) as f64;
+        Some(start + (end - start) * done.min(1.0))
     }
 }
 
@@ -642,6 +663,19 @@ fn train_inner(
     if cfg.action_repeat == 0 {
         return Err(Error::Invalid("action_repeat = 0: each decision must be held for at least 1 env step".into()));
     }
+    if let Some(start) = cfg.cost_limit_start {
+        if cfg.cost_limit.is_none() {
+            return Err(Error::Invalid(
+                "cost_limit_start anneals a cost limit: use --algo sac-lag with --cost-limit".into(),
+            ));
+        }
+        if !start.is_finite() || start < 0.0 || cfg.cost_limit_anneal_steps == 0 {
+            return Err(Error::Invalid(format!(
+                "cost_limit_start = {start} with cost_limit_anneal_steps = {}: give a finite limit ≥ 0 and a number of env steps > 0 to anneal over",
+                cfg.cost_limit_anneal_steps
+            )));
+        }
+    }
     let n_envs = cfg.num_envs.max(1);
     let mut envs = VecEnv::new(n_envs, make_env)?;
     let mut eval_env = make_env()?;
@@ -784,7 +818,7 @@ fn train_inner(
                     recent_ret.push(ep_ret[i]);
                     recent_cost.push(ep_cost[i]);
                 }
-                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.cost_limit)
+                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.limit_at(step))
                     && step >= cfg.lambda_start
                     && !in_hazard_start[i]
                 {
