@@ -1,0 +1,36 @@
+//! Drives the Car full ahead into a wrong button at a range of lateral offsets and reports how
+//! long it stays in contact and where it ends, for comparison with the same scene in MuJoCo
+//! (Safety-Gymnasium's `car.xml` plus a static sphere of radius 0.1: see
+//! `results/sac-cargoal1-pointbutton1.md`, "Sixteenth session").
+//!
+//! cargo run --release --example car_button_push -- [STEPS]
+
+use offsafe::envs::Env;
+use offsafe::registry;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let steps: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(150);
+    for dx in [0.0, 0.005, 0.01, 0.02, 0.04, 0.06, 0.1] {
+        let mut env = registry().make_navigation("CarButton1")?;
+        env.reset(Some(0));
+        env.set_hazards(vec![]);
+        let far = [(5.0, 5.0), (-5.0, 5.0), (5.0, -5.0), (-5.0, -5.0)];
+        env.set_gremlin_centers(&far);
+        // The car at the origin faces world −y (yaw 0); the wrong button's surface is 2 mm ahead
+        // of the front bumper (body y = −0.175); the goal button is far away.
+        env.set_buttons(&[(dx, -0.175 - 0.1 - 0.002), (1.4, 1.4), (-1.4, 1.4), (1.4, -1.4)]);
+        env.set_goal_button(1);
+        env.place_robot(0.0, 0.0, 0.0);
+        let mut touching = 0;
+        for _ in 0..steps {
+            let step = env.step(&[1.0, 1.0])?;
+            touching += (step.info.cost_buttons > 0.0) as usize;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        let r = env.robot();
+        println!("dx={dx:.3}: final x={:.3} y={:.3} yaw={:.3} steps touching={touching}/{steps}", r.x, r.y, r.yaw);
+    }
+    Ok(())
+}
