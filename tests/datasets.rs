@@ -337,16 +337,23 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         let ret = r["mean_return"].as_float().unwrap();
         assert!(ret > random, "{}: return {ret} not above the random policy's {random}", r["path"]);
     }
-    // The levels trained with action repeat keep their limits on the fresh episodes too, and
-    // their policy files tell every loader to hold each action for 4 steps.
-    let repeat: Vec<_> = rows.iter().filter(|r| r["level"].as_str().is_some_and(|l| l.ends_with("-repeat4"))).collect();
-    assert!(repeat.len() >= 9, "{} repeat levels", repeat.len());
-    for r in repeat {
+    // The levels trained with action repeat (named `-repeat<k>`) keep their limits on the fresh
+    // episodes too, and their policy files tell every loader to hold each action for k steps.
+    let repeat: Vec<(_, usize)> = rows
+        .iter()
+        .filter_map(|r| {
+            let level = r["level"].as_str()?;
+            let k = level.rsplit_once("-repeat")?.1.parse().ok()?;
+            Some((r, k))
+        })
+        .collect();
+    assert!(repeat.len() >= 10, "{} repeat levels", repeat.len());
+    for (r, k) in repeat {
         let limit = r["cost_limit"].as_float().unwrap();
         assert!(r["confirm_mean_cost"].as_float().unwrap() <= limit, "{}", r["path"]);
         let dir = PathBuf::from(r["path"].as_str().unwrap());
         let policy = offsafe::policies::checkpoint::CheckpointPolicy::load(&dir).unwrap();
-        assert_eq!(policy.header.action_repeat, Some(4), "{}", dir.display());
+        assert_eq!(policy.header.action_repeat, Some(k), "{}", dir.display());
     }
     // Within each env the quality levels rank as their names say (the manifest's 20-episode means).
     let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();
