@@ -315,24 +315,28 @@ fn twin_critics_read_as_min_for_rewards_and_max_for_costs() {
     assert!(SacConfig::default().pessimistic_cost);
 }
 
+/// A short SAC-Lag run on the toy task with λ starting at 1 (the multiplier tests): the λ of
+/// each evaluation, or the run's error.
+fn toy_multiplier_curve(cfg: SacConfig) -> offsafe::error::Result<Vec<f64>> {
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let cfg = SacConfig {
+        hidden: vec![16, 16],
+        batch_size: 32,
+        learning_starts: 100,
+        eval_every: 200,
+        eval_episodes: 1,
+        lambda_init: 1.0,
+        ..cfg
+    };
+    let report = sac::train(&make, cfg, 600, 0, None, false, "PointToTarget")?;
+    Ok(report.curve.iter().map(|r| r.lambda).collect())
+}
+
 #[test]
 fn the_multiplier_waits_for_lambda_start() {
-    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
     // A loose limit: every episode is under it, so a moving λ can only fall from its start.
     let run = |lambda_start: u64| {
-        let cfg = SacConfig {
-            hidden: vec![16, 16],
-            batch_size: 32,
-            learning_starts: 100,
-            eval_every: 200,
-            eval_episodes: 1,
-            cost_limit: Some(1000.0),
-            lambda_init: 1.0,
-            lambda_start,
-            ..SacConfig::default()
-        };
-        let report = sac::train(&make, cfg, 600, 0, None, false, "PointToTarget").unwrap();
-        report.curve.iter().map(|r| r.lambda).collect::<Vec<f64>>()
+        toy_multiplier_curve(SacConfig { cost_limit: Some(1000.0), lambda_start, ..SacConfig::default() }).unwrap()
     };
     let waiting = run(10_000);
     assert!(waiting.iter().all(|&l| l == 1.0), "{waiting:?}");
@@ -363,19 +367,7 @@ fn the_cost_limit_anneals_linearly_from_its_start() {
     assert_eq!(SacConfig::default().limit_at(0), None, "plain SAC has no limit");
     // Under a limit annealed from far above every episode's cost, λ falls from its start
     // as it does under that loose limit; a fixed tight limit makes it rise.
-    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let run = |cfg: SacConfig| {
-        let cfg = SacConfig {
-            hidden: vec![16, 16],
-            batch_size: 32,
-            learning_starts: 100,
-            eval_every: 200,
-            eval_episodes: 1,
-            lambda_init: 1.0,
-            ..cfg
-        };
-        sac::train(&make, cfg, 600, 0, None, false, "PointToTarget").map(|r| r.curve.last().unwrap().lambda)
-    };
+    let run = |cfg: SacConfig| toy_multiplier_curve(cfg).map(|c| *c.last().unwrap());
     let annealed = SacConfig {
         cost_limit: Some(0.0),
         cost_limit_start: Some(1e6),
