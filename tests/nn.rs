@@ -158,6 +158,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         eval_cost: None,
         actor: Default::default(),
         action_repeat: None,
+        action_scale: None,
     };
     offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
     // The same weights give the same bytes (burn's metadata order varies; we sort it).
@@ -294,6 +295,54 @@ fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
     assert_ne!(a0, a2, "the policy acts differently at x = -0.9 and x = 0.9");
     policy.reset(1);
     assert_eq!(policy.act(&env, &o2), fresh(o2[0]), "a new episode starts with a fresh decision");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// With `action_scale` the env gets the actor's action times the scale: the recorded episodes'
+/// actions (what the env executed) lie within ±scale and move the toy point less than a full-range
+/// actor would; the checkpoint records the scale and a loaded policy applies it; a run starting
+/// from that checkpoint must use the same scale; a scale outside (0, 1] is refused.
+#[test]
+fn sac_with_action_scale_executes_scaled_actions_and_its_checkpoint_applies_them() {
+    use offsafe::algorithms::sac::Recorder;
+    use offsafe::policies::Policy;
+    use offsafe::policies::checkpoint::CheckpointPolicy;
+    let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
+    let cfg = SacConfig { action_scale: 0.25, ..tiny_task_sac() };
+    let mut rec = Recorder { max_episodes: 20, until_return: None, episodes: Vec::new() };
+    sac::train_recorded(&make, cfg.clone(), 1000, 0, false, "PointToTarget", &mut rec).unwrap();
+    let actions: Vec<f32> = rec.episodes.iter().flat_map(|e| e.actions.iter().copied()).collect();
+    assert_eq!(actions.len(), 20 * 50);
+    assert!(actions.iter().all(|a| a.abs() <= 0.25), "an executed action outside ±0.25");
+    assert!(actions.iter().any(|a| a.abs() > 0.2), "the actions fill the scaled range");
+
+    let dir = std::env::temp_dir().join(format!("offsafe-scale-{}", std::process::id()));
+    sac::train(&make, cfg.clone(), 600, 0, Some(&dir), false, "PointToTarget").unwrap();
+    let json = std::fs::read_to_string(dir.join("final/policy.json")).unwrap();
+    assert!(json.contains("\"action_scale\": 0.25"), "{json}");
+    let (header, actor) = offsafe::nn::checkpoint::load(&dir.join("final")).unwrap();
+    let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();
+    policy.reset(0);
+    let env = offsafe::envs::toy::PointToTarget::new();
+    let base = base_device();
+    for o in [[-0.9f32, 1.4], [0.3, 0.2], [1.5, -1.0]] {
+        let mut normalized = Vec::new();
+        header.normalizer.apply(&o, &mut normalized);
+        let raw = values(actor.mean_action(tensor2(normalized, 1, 2, &base)))[0];
+        assert_eq!(policy.act(&env, &o), vec![raw * 0.25], "the loaded policy scales its actor's mean");
+    }
+
+    let init = dir.join("final").display().to_string();
+    let unscaled = SacConfig { init_policy: Some(init.clone()), ..tiny_task_sac() };
+    let err = sac::train(&make, unscaled, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+    assert!(err.contains("action_scale = 0.25") && err.contains("this run has 1"), "{err}");
+    let matching = SacConfig { init_policy: Some(init), ..cfg };
+    sac::train(&make, matching, 10, 0, None, false, "PointToTarget").expect("the same scale goes on");
+    for bad in [0.0, -0.5, 1.5, f64::NAN] {
+        let c = SacConfig { action_scale: bad, ..tiny_task_sac() };
+        let err = sac::train(&make, c, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+        assert!(err.contains("give a factor in (0, 1]"), "{bad}: {err}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

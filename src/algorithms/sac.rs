@@ -120,6 +120,13 @@ pub struct SacConfig {
     /// millimetre, and inside a hazard the cost critic is flat in the action
     /// (results/sac-pointgoal1.md, "Eleventh session").
     pub action_repeat: usize,
+    /// The env action is this times the actor's tanh output (1: the actor's range is the env's).
+    /// Safety-Gym's Car clips its wheel torques at ±0.02 of its ±1 action range, so 98 % of the
+    /// box is full torque and the critic is flat in the action there: the actor's gradient cannot
+    /// move a saturated command (e.g. from full ahead against a wrong button to reverse). At 0.02
+    /// the actor's whole range maps onto the torques the car can use. The replay buffer holds the
+    /// actor's actions; checkpoints record the scale, so `rollout`, `eval` and `collect` apply it.
+    pub action_scale: f64,
 }
 
 impl Default for SacConfig {
@@ -158,11 +165,21 @@ impl Default for SacConfig {
             terminate_above_cost: None,
             hazard_start_prob: 0.0,
             action_repeat: 1,
+            action_scale: 1.0,
         }
     }
 }
 
 impl SacConfig {
+    /// The env action for the actor's action `a` (`action_scale` times it).
+    pub fn scale_action(&self, mut a: Vec<f32>) -> Vec<f32> {
+        if self.action_scale != 1.0 {
+            let k = self.action_scale as f32;
+            a.iter_mut().for_each(|x| *x *= k);
+        }
+        a
+    }
+
     /// The cost limit λ tracks at env step `step`: `cost_limit`, or with `cost_limit_start` the
     /// linear anneal from it (at `lambda_start`) to `cost_limit` (`cost_limit_anneal_steps` later).
     pub fn limit_at(&self, step: u64) -> Option<f64> {
@@ -404,6 +421,13 @@ impl Sac {
                 h.observation_dim, h.hidden, h.action_dim, self.obs_dim, self.cfg.hidden, self.act_dim
             )));
         }
+        let saved_scale = h.action_scale.map_or(1.0, f64::from);
+        if (saved_scale - self.cfg.action_scale).abs() > 1e-6 {
+            return Err(Error::Invalid(format!(
+                "{what} acts with action_scale = {saved_scale}; this run has {} (set `action_scale` to match)",
+                self.cfg.action_scale
+            )));
+        }
         match actor {
             crate::nn::Actor::Gaussian(a) => self.actor = a,
             _ => return Err(Error::Invalid(format!("{what} is not a tanh-Gaussian (SAC) actor"))),
@@ -558,7 +582,9 @@ pub struct TrainReport {
 /// A decision held over `action_repeat` env steps, and what it has collected so far.
 struct Held {
     obs: Vec<f32>,
+    /// The actor's action (what the replay buffer holds) and the env action (`action_scale` times it).
     action: Vec<f32>,
+    executed: Vec<f32>,
     reward: f64,
     cost: f64,
     steps: usize,
@@ -583,7 +609,8 @@ pub fn evaluate(
             if t % repeat == 0 {
                 buf.clear();
                 norm.apply(&obs, &mut buf);
-                a = agent.act(&buf, 1, true);
+                let u = agent.act(&buf, 1, true);
+                a = agent.cfg.scale_action(u);
             }
             let s = env.step(&a)?;
             ret += s.reward;
@@ -662,6 +689,12 @@ fn train_inner(
     }
     if cfg.action_repeat == 0 {
         return Err(Error::Invalid("action_repeat = 0: each decision must be held for at least 1 env step".into()));
+    }
+    if !(cfg.action_scale.is_finite() && cfg.action_scale > 0.0 && cfg.action_scale <= 1.0) {
+        return Err(Error::Invalid(format!(
+            "action_scale = {}: give a factor in (0, 1] (the env action is that times the actor's, e.g. 0.02 for the Car's torque range)",
+            cfg.action_scale
+        )));
     }
     if let Some(start) = cfg.cost_limit_start {
         if cfg.cost_limit.is_none() {
@@ -782,11 +815,12 @@ fn train_inner(
                 flat.chunks(ad).map(|c| c.to_vec()).collect()
             };
             for (&i, action) in fresh.iter().zip(new) {
-                held[i] = Some(Held { obs: obs[i].clone(), action, reward: 0.0, cost: 0.0, steps: 0 });
+                let executed = cfg.scale_action(action.clone());
+                held[i] = Some(Held { obs: obs[i].clone(), action, executed, reward: 0.0, cost: 0.0, steps: 0 });
             }
         }
         let actions: Vec<Vec<f32>> =
-            held.iter().map(|h| h.as_ref().expect("every env holds a decision").action.clone()).collect();
+            held.iter().map(|h| h.as_ref().expect("every env holds a decision").executed.clone()).collect();
         let results = envs.step(&actions);
         for (i, r) in results.into_iter().enumerate() {
             let mut s = r?;
@@ -954,6 +988,7 @@ fn save(
         eval_cost: Some(ec),
         actor: Default::default(),
         action_repeat: (cfg.action_repeat > 1).then_some(cfg.action_repeat),
+        action_scale: (cfg.action_scale != 1.0).then_some(cfg.action_scale as f32),
     };
     checkpoint::save(&dir, &header, &agent.actor.valid())?;
     // The critics and temperature, for a run that goes on from here (`init_critics`).

@@ -246,6 +246,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         eval_cost: Some(ec),
         actor: kind.clone(),
         action_repeat: None,
+        action_scale: None,
     };
     let bar = indicatif::ProgressBar::new(a.run.steps);
     bar.set_style(

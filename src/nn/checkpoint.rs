@@ -37,6 +37,9 @@ pub struct PolicyHeader {
     /// Env steps each of the policy's actions is held for (SAC's `action_repeat`); absent: 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_repeat: Option<usize>,
+    /// The env action is this times the actor's (SAC's `action_scale`); absent: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_scale: Option<f32>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]

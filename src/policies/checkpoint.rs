@@ -1,7 +1,8 @@
 //! A trained policy loaded from a checkpoint folder. It acts with tanh of its mean, or, with
 //! probability `sample_probability` per step, samples from its Gaussian (NeoRL's behaviour rule
 //! takes the mean 80 % of the time and a sample 20 %: `checkpoint:PATH?sample=0.2`). A policy
-//! trained with `action_repeat` holds each action for that many steps, as in training.
+//! trained with `action_repeat` holds each action for that many steps, and one trained with
+//! `action_scale` scales its actions, as in training.
 
 use std::path::{Path, PathBuf};
 
@@ -77,14 +78,18 @@ impl CheckpointPolicy {
         self.header.normalizer.apply(&observation[self.skip..], &mut self.buf);
         let device = base_device();
         let o = tensor2(self.buf.clone(), 1, self.header.observation_dim, &device);
-        if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
+        let mut action = if self.sample_probability > 0.0 && self.rng.random::<f64>() < self.sample_probability {
             let ad = self.header.action_dim;
             let eps: Vec<f32> =
                 (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
             values(self.actor.sample(o, tensor2(eps, 1, ad, &device)))
         } else {
             values(self.actor.mean_action(o))
+        };
+        if let Some(k) = self.header.action_scale {
+            action.iter_mut().for_each(|x| *x *= k);
         }
+        action
     }
 }
 
