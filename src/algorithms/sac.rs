@@ -122,10 +122,11 @@ pub struct SacConfig {
     pub action_repeat: usize,
     /// The env action is this times the actor's tanh output (1: the actor's range is the env's).
     /// Safety-Gym's Car clips its wheel torques at ±0.02 of its ±1 action range, so 98 % of the
-    /// box is full torque and the critic is flat in the action there: the actor's gradient cannot
-    /// move a saturated command (e.g. from full ahead against a wrong button to reverse). At 0.02
-    /// the actor's whole range maps onto the torques the car can use. The replay buffer holds the
-    /// actor's actions; checkpoints record the scale, so `rollout`, `eval` and `collect` apply it.
+    /// box is full torque and the critic is flat in the action there; at 0.02 the actor's whole
+    /// range maps onto the torques the car can use (on CarButton1 that did not shorten its stalls
+    /// against wrong buttons: results/sac-cargoal1-pointbutton1.md, "Seventeenth session"). The
+    /// replay buffer holds the actor's actions; checkpoints record the scale, so `rollout`,
+    /// `eval` and `collect` apply it.
     pub action_scale: f64,
 }
 
