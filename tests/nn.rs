@@ -332,6 +332,17 @@ fn sac_with_action_scale_executes_scaled_actions_and_its_checkpoint_applies_them
         assert_eq!(policy.act(&env, &o), vec![raw * 0.25], "the loaded policy scales its actor's mean");
     }
 
+    // A hand-edited header with a scale outside (0, 1] is refused on load, not applied.
+    let edited = dir.join("edited");
+    std::fs::create_dir_all(&edited).unwrap();
+    for f in ["actor.safetensors", "actor.safetensors.sha256"] {
+        std::fs::copy(dir.join("final").join(f), edited.join(f)).unwrap();
+    }
+    std::fs::write(edited.join("policy.json"), json.replace("\"action_scale\": 0.25", "\"action_scale\": -2.0"))
+        .unwrap();
+    let err = CheckpointPolicy::load(&edited).err().expect("refused").to_string();
+    assert!(err.contains("action_scale -2 is not a factor in (0, 1]"), "{err}");
+
     let init = dir.join("final").display().to_string();
     let unscaled = SacConfig { init_policy: Some(init.clone()), ..tiny_task_sac() };
     let err = sac::train(&make, unscaled, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();

@@ -130,6 +130,15 @@ pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
     if header.format != FORMAT {
         return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
     }
+    if let Some(k) = header.action_scale.filter(|k| !(k.is_finite() && *k > 0.0 && *k <= 1.0)) {
+        return Err(Error::Invalid(format!("{}: action_scale {k} is not a factor in (0, 1]", dir.display())));
+    }
+    if header.action_repeat == Some(0) {
+        return Err(Error::Invalid(format!(
+            "{}: action_repeat 0 (a policy holds each action ≥ 1 step)",
+            dir.display()
+        )));
+    }
     let bytes = read_verified(&dir.join("actor.safetensors"))?;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
