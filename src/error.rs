@@ -34,6 +34,13 @@ pub enum Error {
         source: std::io::Error,
     },
 
+    #[error("could not write {path}: {source}")]
+    Write {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+
     #[error("layout sampling failed for `{env}` after {attempts} attempts: the objects do not fit in the extents")]
     Layout { env: String, attempts: usize },
 

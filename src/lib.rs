@@ -5,6 +5,7 @@
 //! - [`envs`]: the environment API, declarative definitions, the registry and the tasks;
 //! - [`policies`]: rollout policies (uniform random, privileged scripted controller);
 //! - [`rollout`]: running episodes and summarizing them;
+//! - [`output`]: the one path every written file takes (claims, locks, atomic renames);
 //! - [`cli`]: the `offsafe` command line.
 
 pub mod algorithms;
@@ -14,8 +15,10 @@ pub mod envs;
 pub mod error;
 pub mod evaluation;
 pub mod nn;
+pub mod output;
 pub mod policies;
 pub mod rollout;
+pub mod runs;
 pub mod sim;
 
 pub use envs::{Env, Step, StepInfo, make, registry};

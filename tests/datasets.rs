@@ -209,8 +209,49 @@ fn verify_replays_episodes_and_catches_a_tampered_action() {
     let _ = std::fs::remove_file(&path);
 }
 
+/// A Python with the PyPI `mcap` and `numpy` packages: a virtual environment under cargo's
+/// target folder, made (and the packages installed into it) on first use; `None` where there is
+/// no `python3` at all.
+fn python_with_readers() -> Option<PathBuf> {
+    let system = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    if Command::new(&system).arg("--version").output().is_err() {
+        return None;
+    }
+    let venv = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("python-readers");
+    let python = venv.join("bin").join("python");
+    let ready = |p: &std::path::Path| {
+        Command::new(p).args(["-c", "import mcap, numpy"]).output().is_ok_and(|o| o.status.success())
+    };
+    if ready(&python) {
+        return Some(python);
+    }
+    let run = |cmd: &mut Command, what: &str| {
+        let o = cmd.output().unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(
+            o.status.success(),
+            "{what} failed:\n{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    run(
+        Command::new(&system).args(["-m", "venv", "--clear"]).arg(&venv),
+        "python3 -m venv (Debian: apt-get install python3-venv)",
+    );
+    run(
+        Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "mcap", "numpy"]),
+        "pip install mcap numpy into the test's virtual environment",
+    );
+    assert!(ready(&python), "mcap and numpy do not import after installing them");
+    Some(python)
+}
+
 #[test]
 fn python_readers_understand_the_files() {
+    let Some(python) = python_with_readers() else {
+        eprintln!("skipped: no python3 on this machine, so the Python readers cannot be checked");
+        return;
+    };
     let c = collect(registry(), &recipe("PointGoal1", 4, Some(0.5)), 0, false).unwrap();
     let mcap = temp("py.mcap");
     let npz = temp("py.npz");
@@ -220,15 +261,16 @@ fn python_readers_understand_the_files() {
         .arg(&mcap)
         .arg("--out")
         .arg(&npz)
+        .arg("--force")
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let out =
-        Command::new("python3").arg("tests/interop_check.py").arg(&mcap).arg(&npz).args(["6", "4000", "60"]).output();
-    let out = out.expect("python3 runs (CI installs the mcap and numpy packages)");
+        Command::new(&python).arg("tests/interop_check.py").arg(&mcap).arg(&npz).args(["6", "4000", "60"]).output();
+    let out = out.expect("the test's python runs");
     assert!(
         out.status.success(),
-        "python check failed (needs `pip install mcap numpy`):\n{}{}",
+        "python check failed:\n{}{}",
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );

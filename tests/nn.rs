@@ -162,6 +162,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         budget: None,
         budget_release: None,
         recovery_above_cost: None,
+        actor_sha256: None,
     };
     offsafe::nn::checkpoint::save(&dir, &header, &actor).unwrap();
     // The same weights give the same bytes (burn's metadata order varies; we sort it).
@@ -171,7 +172,9 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         assert_eq!(std::fs::read(dir.join("actor.safetensors")).unwrap(), first);
     }
     let (h2, loaded) = offsafe::nn::checkpoint::load(&dir).unwrap();
-    assert_eq!(h2, header);
+    // The header comes back as saved, plus the SHA-256 of the weights it was saved with.
+    assert_eq!(h2.actor_sha256.as_deref(), Some(offsafe::output::sha256_hex(&first).as_str()));
+    assert_eq!(h2, offsafe::nn::checkpoint::PolicyHeader { actor_sha256: h2.actor_sha256.clone(), ..header.clone() });
     let x = vec![0.1f32, -0.2, 0.3, 0.9, 1.0, 0.0, -1.0, 0.5];
     let a = values(actor.mean_action(tensor2(x.clone(), 2, 4, &base)));
     let b = values(loaded.mean_action(tensor2(x, 2, 4, &base)));

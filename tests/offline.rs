@@ -710,7 +710,9 @@ fn cpq_alpha_forms_step_as_hand_computed() {
 #[test]
 fn every_shipped_algorithm_config_parses() {
     use offsafe::algorithms::read_config;
-    fn parses<T: for<'de> serde::Deserialize<'de> + Default>(path: Option<&std::path::Path>) -> Result<(), String> {
+    fn parses<T: for<'de> serde::Deserialize<'de> + serde::Serialize + Default>(
+        path: Option<&std::path::Path>,
+    ) -> Result<(), String> {
         read_config::<T>(path).map(|_| ()).map_err(|e| e.to_string())
     }
     let mut n = 0;

@@ -201,7 +201,7 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("at least 1"));
     let bad = bench_with(&["--cost-limits=-5"]);
     let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(!bad.status.success() && err.contains("expected a finite κ ≥ 0"), "{err}");
+    assert!(!bad.status.success() && err.contains("a cost limit is a finite number ≥ 0"), "{err}");
     for (flag, said) in [
         ("--recipes=tiyn", "no recipe named `tiyn`"),
         ("--algorithms=bcq", "has no `bcq`; its algorithms are bc, bc-safe"),

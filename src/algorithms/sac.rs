@@ -1103,7 +1103,8 @@ fn train_inner(
                 last = agent.update(&batch);
             }
             if step.is_multiple_of(cfg.eval_every.max(1)) || step == steps {
-                let (er, ec) = evaluate(&mut agent, eval_env.as_mut(), &norm, cfg.eval_episodes, 1_000_000 + seed)?;
+                let (er, ec) =
+                    evaluate(&mut agent, eval_env.as_mut(), &norm, cfg.eval_episodes, seed.wrapping_add(1_000_000))?;
                 let k = recent_ret.len().min(10);
                 let mean_last =
                     |v: &[f64]| if k == 0 { f64::NAN } else { v[v.len() - k..].iter().sum::<f64>() / k as f64 };
@@ -1222,6 +1223,7 @@ fn save_agent(dir: &Path, agent: &Sac, norm: &Normalizer, cfg: &SacConfig, stamp
         budget: cfg.budget,
         budget_release: cfg.budget_release(),
         recovery_above_cost: None,
+        actor_sha256: None,
     };
     checkpoint::save(dir, &header, &agent.actor.valid())?;
     // The critics and temperature, for a run that goes on from here (`init_critics`).

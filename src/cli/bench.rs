@@ -3,7 +3,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use serde::Deserialize;
 
-use super::train::{OfflineAlgo, TrainArgs, evaluate, train};
+use super::train::{OfflineAlgo, TrainArgs, evaluate, identity, train};
 use crate::datasets::collect::collect;
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset};
@@ -13,6 +13,7 @@ use crate::evaluation::plots::{PlotPoint, reward_cost_svg};
 use crate::evaluation::{ReferenceScores, normalized_cost};
 use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout};
+use crate::runs::{self, Existing};
 
 const EMBEDDED_SUITES: &[(&str, &str)] = &[("quick", include_str!("../../datasets/suites/quick.toml"))];
 const EMBEDDED_RECIPES: &[(&str, &str)] = &[("quick-pointgoal1", include_str!("../../datasets/quick-pointgoal1.toml"))];
@@ -36,7 +37,7 @@ pub struct BenchArgs {
     pub algorithms: Option<Vec<String>>,
     /// Cost limits κ (comma-separated) instead of the suite's: safe algorithms train once per κ,
     /// every policy is scored against each.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = super::parse_cost_limit)]
     pub cost_limits: Option<Vec<f64>>,
     /// Training runs side by side (0 = one per core). Each run is seeded on its own, so the
     /// results do not depend on this.
@@ -47,7 +48,7 @@ pub struct BenchArgs {
     /// suite's. Finished runs are only scored again, so e.g. `--final-episodes 100` re-scores a
     /// finished suite for a safe/unsafe verdict near κ, where 10 heavy-tailed episodes decide
     /// by noise.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_episodes)]
     pub final_episodes: Option<usize>,
 }
 
@@ -87,9 +88,31 @@ fn load_suite(spec: &str) -> Result<(Suite, Option<PathBuf>)> {
             (t, p.parent().map(Path::to_path_buf))
         }
     };
-    let suite: Suite =
-        toml::from_str(&text).map_err(|e| Error::definition(spec, e.to_string().trim_end().to_string()))?;
-    Ok((suite, base))
+    Ok((Suite::parse(spec, &text)?, base))
+}
+
+impl Suite {
+    /// Parses and checks a suite file's text (`source` names it in errors).
+    fn parse(source: &str, text: &str) -> Result<Self> {
+        let suite: Suite =
+            toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))?;
+        let bad = |m: &str| Err(Error::definition(source, m.to_string()));
+        if suite.recipes.is_empty() || suite.algorithms.is_empty() || suite.seeds.is_empty() {
+            return bad("`recipes`, `algorithms` and `seeds` each need at least one entry");
+        }
+        if suite.steps == 0 || suite.eval_every == 0 || suite.eval_episodes == 0 {
+            return bad("`steps`, `eval_every` and `eval_episodes` must each be at least 1");
+        }
+        if suite.cost_limit.iter().chain(&suite.cost_limits).any(|k| !(k.is_finite() && *k >= 0.0)) {
+            return bad("cost limits must be finite numbers ≥ 0");
+        }
+        Ok(suite)
+    }
+}
+
+/// Checks a suite file's text as `bench --suite FILE` would read it.
+pub fn check_suite(source: &str, text: &str) -> Result<()> {
+    Suite::parse(source, text).map(|_| ())
 }
 
 fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
@@ -106,6 +129,8 @@ struct Job {
     recipe: String,
     kappa: Option<f64>,
     seed: u64,
+    /// Why it runs: new, restarted (interrupted) or retrained (its identity changed).
+    note: &'static str,
     args: TrainArgs,
 }
 
@@ -178,14 +203,16 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
     let next = AtomicUsize::new(0);
     let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
     if let Some(dir) = log.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
     }
+    // An append log, so not written whole through a claim; held to the same target rules.
+    crate::output::check_target(log, crate::output::Overwrite::Replace)?;
     let log = Mutex::new(
         std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(log)
-            .map_err(|e| Error::Io { path: log.display().to_string(), source: e })?,
+            .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?,
     );
     std::thread::scope(|scope| {
         for _ in 0..workers.clamp(1, jobs.len().max(1)) {
@@ -193,10 +220,21 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
+                    let line = format!(
+                        "{} {} on {} (κ {}, seed {}) → {}\n",
+                        job.note,
+                        job.algo,
+                        job.recipe,
+                        kappa_label(job.kappa),
+                        job.seed,
+                        job.args.run.out.display()
+                    );
+                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
                     eprintln!(
-                        "[{}/{}] training {} on {} (κ {}, seed {}) → {}",
+                        "[{}/{}] {} {} on {} (κ {}, seed {}) → {}",
                         i + 1,
                         jobs.len(),
+                        job.note,
                         job.algo,
                         job.recipe,
                         kappa_label(job.kappa),
@@ -236,6 +274,20 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
         ))),
         None => Ok(()),
     }
+}
+
+/// A bench writes only into a new or empty folder, or one an earlier bench wrote.
+fn check_bench_folder(out: &Path) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(out) else { return Ok(()) };
+    let names: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
+    let ours = ["bench.log", "datasets", "runs", "results.md", "results.csv", "results.svg"];
+    if names.is_empty() || names.iter().any(|n| ours.contains(&n.as_str())) {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!(
+        "{} is not empty and holds no bench (no bench.log, datasets/ or runs/): choose a new or empty --out",
+        out.display()
+    )))
 }
 
 /// Per algorithm over the (dataset, κ) cells: how many are safe, and DSRL's averages.
@@ -282,6 +334,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let refs = ReferenceScores::embedded()?;
+    check_bench_folder(&a.out)?;
 
     // 1. The datasets, and the training runs the grid is missing.
     let mut cells = Vec::new();
@@ -314,10 +367,8 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         for (algo, algo_enum) in &algos {
             for kappa in training_limits(*algo_enum, own, &kappas) {
                 for &seed in &suite.seeds {
-                    let out = a.out.join("runs").join(run_name(algo, &recipe, own, kappa, seed));
-                    if out.join("final").join("policy.json").exists() {
-                        continue;
-                    }
+                    let name = run_name(algo, &recipe, own, kappa, seed);
+                    let out = a.out.join("runs").join(&name);
                     // A variant takes its own entry in [configs], else its algorithm's.
                     let config = suite
                         .configs
@@ -325,18 +376,35 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                         .or_else(|| suite.configs.get(algo_enum.algo.name().as_str()))
                         .map(|c| base.as_deref().map_or_else(|| PathBuf::from(c), |b| b.join(c)));
                     let train_kappa = if algo_enum.unconstrained { Some(UNCONSTRAINED_KAPPA) } else { kappa };
+                    let args = TrainArgs {
+                        algo: algo_enum.algo,
+                        dataset: path.clone(),
+                        // The bench owns its run folders: an unfinished or outdated one is restarted.
+                        run: super::RunArgs {
+                            cost_limit: train_kappa,
+                            steps: suite.steps,
+                            seed,
+                            out,
+                            config,
+                            force: true,
+                        },
+                        eval_every: suite.eval_every,
+                        eval_episodes: suite.eval_episodes.min(5),
+                    };
+                    // A cell is done only when its completion record says so, for this identity.
+                    let note = match runs::inspect(&args.run.out) {
+                        Existing::Finished(r) if r.identity == identity(&args)?.0 => continue,
+                        Existing::Finished(_) => "retraining: its dataset, config, budget or binary changed",
+                        Existing::Unfinished => "restarting: unfinished (no completion record)",
+                        Existing::Empty | Existing::Foreign => "training",
+                    };
                     jobs.push(Job {
                         algo: algo.clone(),
                         recipe: recipe.name.clone(),
                         kappa: train_kappa,
                         seed,
-                        args: TrainArgs {
-                            algo: algo_enum.algo,
-                            dataset: path.clone(),
-                            run: super::RunArgs { cost_limit: train_kappa, steps: suite.steps, seed, out, config },
-                            eval_every: suite.eval_every,
-                            eval_episodes: suite.eval_episodes.min(5),
-                        },
+                        note,
+                        args,
                     });
                 }
             }
@@ -366,8 +434,12 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 let (mut rets, mut costs, mut spread) = (Vec::new(), Vec::new(), None);
                 for &seed in &suite.seeds {
                     let out = a.out.join("runs").join(run_name(algo, recipe, *own, kappa, seed));
+                    if !matches!(runs::inspect(&out), Existing::Finished(_)) {
+                        return Err(Error::Invalid(format!("{} has not finished: no score for it", out.display())));
+                    }
                     // The final checkpoint: choosing the best by online evaluation would leak test rollouts.
-                    let s = evaluate(registry, &out.join("final"), final_episodes, 3_000_000 + seed, kappa, 0)?;
+                    let s =
+                        evaluate(registry, &out.join("final"), final_episodes, seed.wrapping_add(3_000_000), kappa, 0)?;
                     rets.push(s.mean_return);
                     costs.push(s.mean_cost);
                     spread = Some((s.std_return, s.std_cost));

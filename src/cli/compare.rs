@@ -14,7 +14,7 @@ pub struct CompareArgs {
     /// Comma-separated policies.
     #[arg(long, default_value = "random,scripted:0,scripted:2")]
     pub policies: String,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub episodes: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -67,7 +67,7 @@ pub fn run(registry: &Registry, a: CompareArgs) -> Result<()> {
         "{} episodes per cell, seeds {}..{}; return and cost are mean ± std over episodes\n",
         a.episodes,
         a.seed,
-        a.seed + a.episodes as u64 - 1
+        a.seed.wrapping_add(a.episodes as u64 - 1)
     );
     print!("| env |");
     for p in &policies {

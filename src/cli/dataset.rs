@@ -19,8 +19,11 @@ pub struct CollectArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Worker threads (0 = all cores); the file does not depend on it.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::parse_threads)]
     pub threads: usize,
+    /// Replace an existing output file (and its .sha256) instead of refusing.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -37,20 +40,27 @@ pub enum DatasetCommand {
     /// terminals, timeouts; validation under val_*).
     Export {
         file: PathBuf,
-        #[arg(long, default_value = "npz")]
+        /// Output format: npz (NumPy's zip of arrays, read by CORL, OSRL and d3rlpy).
+        #[arg(long, default_value = "npz", value_parser = ["npz"])]
         format: String,
+        /// Output file (with a .sha256 manifest beside it); its folder is created.
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing output file instead of refusing.
+        #[arg(long)]
+        force: bool,
     },
 }
 
 pub fn run_collect(registry: &Registry, a: CollectArgs) -> Result<()> {
     let recipe = Recipe::read(&a.recipe)?;
     let out = a.out.unwrap_or_else(|| PathBuf::from(format!("{}.mcap", recipe.name)));
+    // Claimed before collecting: a second writer of the same file is refused at once.
+    let claim = crate::output::ManifestClaim::new(&out, crate::output::Overwrite::forced(a.force))?;
     let t = std::time::Instant::now();
     let collection = collect(registry, &recipe, a.threads, true)?;
     let bytes = collection.to_bytes()?;
-    let digest = datasets::write_atomic(&out, &bytes)?;
+    let digest = claim.commit(&bytes)?;
     let m = &collection.metadata;
     let transitions: f64 = m.get("transitions").and_then(|v| v.parse().ok()).unwrap_or(0.0);
     println!(
@@ -72,15 +82,16 @@ pub fn run(registry: &Registry, cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Info { file, json } => info(&file, json),
         DatasetCommand::Verify { file } => verify(registry, &file),
-        DatasetCommand::Export { file, format, out } => {
+        DatasetCommand::Export { file, format, out, force } => {
             if format != "npz" {
                 return Err(Error::Invalid(format!("unknown export format `{format}`; supported: npz")));
             }
+            let claim = crate::output::ManifestClaim::new(&out, crate::output::Overwrite::forced(force))?;
             let d = Dataset::read(&file)?;
-            datasets::npz::export(&d, &out)?;
+            let digest = claim.commit(&datasets::npz::to_bytes(&d)?)?;
             let f = d.flat(Split::Train);
             println!(
-                "wrote {} ({} train transitions, keys observations, next_observations, actions, rewards, costs, terminals, timeouts)",
+                "wrote {} ({} train transitions, keys observations, next_observations, actions, rewards, costs, terminals, timeouts); sha256 {digest}",
                 out.display(),
                 f.len()
             );
@@ -142,6 +153,18 @@ fn verify(registry: &Registry, file: &std::path::Path) -> Result<()> {
         None => println!("no manifest beside the file; sha256 {actual}"),
     }
     let d = Dataset::read(file)?;
+    for e in &d.episodes {
+        let arrays =
+            [("observations", &e.observations), ("actions", &e.actions), ("rewards", &e.rewards), ("costs", &e.costs)];
+        if let Some((name, _)) = arrays.iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())) {
+            return Err(Error::Dataset(format!(
+                "{}: episode {} ({:?}) has non-finite {name}: the data cannot be trained on",
+                file.display(),
+                e.index,
+                e.split
+            )));
+        }
+    }
     let m = &d.metadata;
     let recipe = Recipe::parse("stored recipe", m.get("recipe").map(String::as_str).unwrap_or(""))?;
     let hash = registry.definition_hash(&recipe.env)?;

@@ -11,6 +11,8 @@ mod zoo;
 
 use std::path::PathBuf;
 
+pub use bench::check_suite;
+
 use clap::{Parser, Subcommand};
 
 use crate::envs::Registry;
@@ -56,19 +58,53 @@ pub enum Command {
 /// episode cost limit for the safe algorithms.
 #[derive(clap::Args, Debug, Clone)]
 pub struct RunArgs {
-    /// Episode cost limit κ (safe algorithms optimize under it; evaluation reports against it).
-    #[arg(long)]
+    /// Episode cost limit κ ≥ 0 (safe algorithms optimize under it; evaluation reports against it).
+    #[arg(long, value_parser = parse_cost_limit)]
     pub cost_limit: Option<f64>,
-    #[arg(long)]
+    /// Training budget: gradient updates (offline) or env steps (online), at least 1.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub steps: u64,
+    /// Seed of the run (network initialization, batches, evaluation episodes).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output folder: curve.csv, best/ and final/ checkpoints (and checkpoints/ for online runs).
+    /// Output folder: run.json (the completion record, written last), config.toml, curve.csv,
+    /// checkpoints/ (one per evaluation), best/ and final/.
     #[arg(long)]
     pub out: PathBuf,
     /// TOML file with the algorithm's hyperparameters (unknown keys are rejected).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Replace a finished run (or a folder that is not a run) at --out instead of refusing.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `--threads`: 0 (all cores) up to 64 per core; the results never depend on it.
+pub fn parse_threads(s: &str) -> std::result::Result<usize, String> {
+    let n: usize = s.parse().map_err(|_| format!("`{s}` is not a thread count"))?;
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    if n > 64 * cores {
+        return Err(format!("{n} threads on {cores} cores: at most {} (0 = one per core)", 64 * cores));
+    }
+    Ok(n)
+}
+
+/// `--episodes` and the like: at least one.
+pub fn parse_episodes(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("0 episodes: a mean needs at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("`{s}` is not a number of episodes")),
+    }
+}
+
+/// `--cost-limit`: a finite κ ≥ 0.
+pub fn parse_cost_limit(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(k) if k.is_finite() && k >= 0.0 => Ok(k),
+        Ok(k) => Err(format!("{k}: a cost limit is a finite number ≥ 0")),
+        Err(_) => Err(format!("`{s}` is not a number")),
+    }
 }
 
 pub fn run(cli: Cli) -> Result<()> {

@@ -15,13 +15,13 @@ pub struct RolloutArgs {
     /// `random`, `scripted[:<caution>]` (navigation) or `gait` (locomotion).
     #[arg(long, default_value = "random")]
     pub policy: PolicySpec,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub episodes: usize,
     /// Episode i uses seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Worker threads (0 = all cores). Steps per second are per thread.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::parse_threads)]
     pub threads: usize,
     /// One JSON object per line.
     #[arg(long)]

@@ -24,6 +24,7 @@ use crate::nn::checkpoint::{self, PolicyHeader};
 use crate::policies::PolicySpec;
 use crate::policies::checkpoint::CheckpointPolicy;
 use crate::rollout::{EpisodeStats, Timing, mean_std, rollout_with, run_episode};
+use crate::runs::{self, Identity};
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 pub enum OfflineAlgo {
@@ -66,9 +67,11 @@ pub struct TrainArgs {
     pub dataset: PathBuf,
     #[command(flatten)]
     pub run: super::RunArgs,
-    #[arg(long, default_value_t = 1000)]
+    /// Evaluate in simulation (and keep a checkpoint) every this many updates, and at the end.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub eval_every: u64,
-    #[arg(long, default_value_t = 10)]
+    /// Episodes of each periodic evaluation.
+    #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub eval_episodes: usize,
 }
 
@@ -81,15 +84,15 @@ pub struct EvalArgs {
     /// The env to evaluate in (default: the checkpoint's own env).
     #[arg(long)]
     pub env: Option<String>,
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = super::parse_episodes)]
     pub episodes: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Episode cost limit κ for the normalized cost.
-    #[arg(long)]
+    /// Episode cost limit κ ≥ 0 for the normalized cost.
+    #[arg(long, value_parser = super::parse_cost_limit)]
     pub cost_limit: Option<f64>,
     /// Worker threads (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::parse_threads)]
     pub threads: usize,
     #[arg(long)]
     pub json: bool,
@@ -215,9 +218,25 @@ pub fn build(
     }
 }
 
+/// What determines a training run: a finished run with the same identity need not run again.
+pub fn identity(a: &TrainArgs) -> Result<Identity> {
+    let mut id = Identity::new("train", a.run.seed, a.run.steps);
+    id.put("algo", a.algo.name());
+    id.put("dataset_sha256", runs::file_sha256(&a.dataset)?);
+    id.put_config(a.run.config.as_deref())?;
+    id.put("cost_limit", a.run.cost_limit.map_or_else(|| "the dataset's".to_string(), |k| k.to_string()));
+    id.put("eval_every", a.eval_every);
+    id.put("eval_episodes", a.eval_episodes);
+    Ok(id)
+}
+
 /// Trains an offline algorithm and returns the final evaluation (return, cost). Writes
-/// `config.toml` (the hyperparameters used), `curve.csv`, and `best/` and `final/` checkpoints.
+/// `run.json` (running), `config.toml` (the hyperparameters used), `curve.csv`, a checkpoint per
+/// evaluation under `checkpoints/` and the best one in `best/`; at the end `final/` and `run.json`
+/// (finished). A run folder holding an unfinished run is restarted, and says so on stderr.
 pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
+    let started = std::time::Instant::now();
+    let id = identity(a)?;
     let (metadata, flat) = crate::datasets::read_flat(&a.dataset, Split::Train)?;
     let recipe = Recipe::parse("the dataset's recipe", metadata.get("recipe").map(String::as_str).unwrap_or(""))?;
     let options = EnvOptions { include_x_position: recipe.include_x_position };
@@ -228,6 +247,9 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
     let (mut algo, data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
+    if let Some(said) = runs::begin(&a.run.out, &id, a.run.force)? {
+        eprintln!("{said}");
+    }
     crate::datasets::write_atomic(&a.run.out.join("config.toml"), used.as_bytes())?;
     let (hidden, kind) = algo.actor_layout();
     let refs = ReferenceScores::embedded()?;
@@ -250,6 +272,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         budget: None,
         budget_release: None,
         recovery_above_cost: None,
+        actor_sha256: None,
     };
     let bar = indicatif::ProgressBar::new(a.run.steps);
     bar.set_style(
@@ -258,7 +281,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     );
     let mut csv = String::new();
     let mut best: Option<f64> = None;
-    let mut last = (f64::NAN, f64::NAN);
+    let mut last = None;
     for step in 1..=a.run.steps {
         let metrics = algo.update(&data);
         if let Some((name, _)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
@@ -271,7 +294,10 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
             let mut policy = CheckpointPolicy::from_parts(header(step, 0.0, 0.0), algo.actor());
             let mut timing = Timing::default();
             let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
-                .map(|k| run_episode(env.as_mut(), &mut policy, k, 1_000_000 + a.run.seed + k as u64, &mut timing))
+                .map(|k| {
+                    let seed = a.run.seed.wrapping_add(1_000_000 + k as u64);
+                    run_episode(env.as_mut(), &mut policy, k, seed, &mut timing)
+                })
                 .collect::<Result<_>>()?;
             let (er, _) = mean_std(eps.iter().map(|e| e.ret));
             let (ec, _) = mean_std(eps.iter().map(|e| e.cost));
@@ -291,24 +317,30 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
                 best = Some(score);
                 checkpoint::save_actor(&a.run.out.join("best"), &h, &actor)?;
             }
-            checkpoint::save_actor(&a.run.out.join("final"), &h, &actor)?;
+            checkpoint::save_actor(&a.run.out.join("checkpoints").join(format!("step_{step:09}")), &h, &actor)?;
             crate::datasets::write_atomic(&a.run.out.join("curve.csv"), csv.as_bytes())?;
-            last = (er, ec);
+            last = Some((h, actor, er, ec));
         }
         bar.set_position(step);
     }
     bar.finish_and_clear();
-    Ok(last)
+    // The last step is always evaluated, so `last` is the final policy.
+    let (h, actor, er, ec) = last.ok_or_else(|| Error::Invalid("training ran no update".into()))?;
+    checkpoint::save_actor(&a.run.out.join("final"), &h, &actor)?;
+    let result = [("eval_return", er), ("eval_cost", ec), ("seconds", started.elapsed().as_secs_f64())];
+    runs::finish(&a.run.out, &id, result.into_iter().map(|(k, v)| (k.to_string(), v)).collect())?;
+    Ok((er, ec))
 }
 
 pub fn run_train(registry: &Registry, a: TrainArgs) -> Result<()> {
     let t = std::time::Instant::now();
     let (er, ec) = train(registry, &a)?;
     println!(
-        "{:?}: {} steps in {:.1} s; final eval return {er:.2}, cost {ec:.2}; wrote {}",
-        a.algo,
+        "{}: {} updates in {:.1} s; final evaluation ({} episodes) return {er:.2}, cost {ec:.2}; wrote {}",
+        a.algo.name(),
         a.run.steps,
         t.elapsed().as_secs_f64(),
+        a.eval_episodes,
         a.run.out.display()
     );
     Ok(())

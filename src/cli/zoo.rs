@@ -20,7 +20,7 @@ pub struct ZooArgs {
     #[arg(long, default_value = "low=0.25,medium=0.5,high=0.75,expert=1.0")]
     pub levels: String,
     /// Episodes for the manifest's evaluation of each chosen checkpoint.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = super::parse_episodes)]
     pub episodes: usize,
     /// The manifest to update (one row per env and level).
     #[arg(long, default_value = "datasets/policies/manifest.toml")]
@@ -36,7 +36,7 @@ pub struct ZooArgs {
     /// Safe levels (a SAC-Lagrangian run): only checkpoints whose mean episode cost is within
     /// this limit are candidates, and fractions are of the best such return (DSRL's experts per
     /// cost limit). The rows record the limit.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_cost_limit)]
     pub cost_limit: Option<f64>,
     /// With --cost-limit: each checkpoint within the limit is evaluated again over this many
     /// fresh episodes (seeds from 1,000,000) and stays a candidate only if it is within the limit

@@ -121,6 +121,13 @@ fn run_candidate(
         }
         let mut s = env.step(&action)?;
         s.observation = recorder.record(std::mem::take(&mut s.observation));
+        if !(s.reward.is_finite() && s.cost.is_finite() && s.observation.iter().all(|v| v.is_finite())) {
+            return Err(Error::Dataset(format!(
+                "candidate {candidate} (seed {seed}) produced a non-finite observation, reward or cost at step {}: \
+                 check the recipe's variant (noise, dynamics scales)",
+                e.len() + 1
+            )));
+        }
         e.push(&action, &s);
         recorded = s.observation;
         if s.terminated || s.truncated {
@@ -258,7 +265,10 @@ pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: b
                 }
             }
         }
-        drawn.insert(split, next);
+        // The candidates the kept episodes needed (one past the last kept), not how far the
+        // parallel batches ran, which depends on the thread count.
+        let used = safe.iter().chain(&unsafe_).chain(&any).map(|e| e.candidate + 1).max().unwrap_or(0);
+        drawn.insert(split, used);
         let (mut s_iter, mut u_iter, mut a_iter) = (safe.into_iter(), unsafe_.into_iter(), any.into_iter());
         for (k, class) in classes.iter().enumerate() {
             let mut e = match class {

@@ -19,17 +19,25 @@ pub mod sampler;
 pub use reader::read_flat;
 
 use std::collections::BTreeMap;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use sha2::Digest;
 
 use crate::envs::registry::hex;
 use crate::error::{Error, Result};
 
-pub const FORMAT_VERSION: &str = "1";
+pub const FORMAT_VERSION: &str = "2";
 pub const TOPIC: &str = "/episode";
 pub const METADATA_NAME: &str = "offsafe.dataset";
+/// The metadata entry that holds the SHA-256 of all the others (see [`metadata_digest`]): a
+/// changed byte anywhere in the record (the stored recipe, φ, the counts) is refused on read.
+pub const METADATA_CHECKSUM: &str = "metadata_sha256";
+
+/// SHA-256 of a metadata record without its checksum entry, over its JSON form (keys sorted).
+pub fn metadata_digest(metadata: &BTreeMap<String, String>) -> String {
+    let rest: BTreeMap<&String, &String> = metadata.iter().filter(|(k, _)| k.as_str() != METADATA_CHECKSUM).collect();
+    crate::output::sha256_hex(&serde_json::to_vec(&rest).expect("string maps serialize"))
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -244,8 +252,9 @@ pub fn to_bytes_with(
         channel_meta.insert("observation_dim".to_string(), od.to_string());
         channel_meta.insert("action_dim".to_string(), ad.to_string());
         let channel = w.add_channel(schema, TOPIC, "cdr", &channel_meta).map_err(io)?;
-        w.write_metadata(&mcap::records::Metadata { name: METADATA_NAME.to_string(), metadata: metadata.clone() })
-            .map_err(io)?;
+        let mut sealed = metadata.clone();
+        sealed.insert(METADATA_CHECKSUM.to_string(), metadata_digest(metadata));
+        w.write_metadata(&mcap::records::Metadata { name: METADATA_NAME.to_string(), metadata: sealed }).map_err(io)?;
         for (k, e) in episodes.iter().enumerate() {
             let header = mcap::records::MessageHeader {
                 channel_id: channel,
@@ -260,32 +269,13 @@ pub fn to_bytes_with(
     Ok(cursor.into_inner())
 }
 
-/// Writes `bytes` to `path` atomically (temporary file, fsync, rename) and a `<path>.sha256`
-/// manifest beside it. Returns the hex digest.
+/// Writes `bytes` to `path` atomically with a `<path>.sha256` manifest beside it, replacing an
+/// earlier file of the caller's own (see [`crate::output`]). Returns the hex digest.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<String> {
-    let digest = hex(&sha2::Sha256::digest(bytes));
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset.mcap".into());
-    let write = |target: &Path, data: &[u8]| -> Result<()> {
-        let io = |e: std::io::Error| Error::Io { path: target.display().to_string(), source: e };
-        let tmp = target.with_extension(format!("tmp-{}", std::process::id()));
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(data).map_err(io)?;
-        f.sync_all().map_err(io)?;
-        std::fs::rename(&tmp, target).map_err(io)
-    };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
-    }
-    write(path, bytes)?;
-    write(&manifest_path(path), format!("{digest}  {name}\n").as_bytes())?;
-    Ok(digest)
+    crate::output::write_with_manifest(path, bytes, crate::output::Overwrite::Replace)
 }
 
-pub fn manifest_path(path: &Path) -> PathBuf {
-    let mut p = path.as_os_str().to_owned();
-    p.push(".sha256");
-    PathBuf::from(p)
-}
+pub use crate::output::manifest_path;
 
 /// SHA-256 of a file and the digest its manifest records (if there is one).
 pub fn checksums(path: &Path) -> Result<(String, Option<String>)> {

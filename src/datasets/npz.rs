@@ -29,9 +29,9 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-/// Writes the train split (and, if present, the validation split under `val_*` keys).
-pub fn export(dataset: &Dataset, path: &Path) -> Result<()> {
-    let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), source: e };
+/// The train split (and, if present, the validation split under `val_*` keys) as npz bytes.
+pub fn to_bytes(dataset: &Dataset) -> Result<Vec<u8>> {
+    let io = |e: std::io::Error| Error::Dataset(format!("cannot write npz: {e}"));
     let mut arrays: Vec<(String, Vec<u8>)> = Vec::new();
     for (split, prefix) in [(Split::Train, ""), (Split::Validation, "val_")] {
         let f = dataset.flat(split);
@@ -50,19 +50,19 @@ pub fn export(dataset: &Dataset, path: &Path) -> Result<()> {
         let starts: Vec<u8> = f.episode_starts.iter().flat_map(|&s| (s as i64).to_le_bytes()).collect();
         arrays.push((format!("{prefix}episode_starts"), npy("<i8", &[f.episode_starts.len()], &starts)));
     }
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    {
-        let file = std::fs::File::create(&tmp).map_err(io)?;
-        let mut zip = zip::ZipWriter::new(file);
-        let options = zip::write::SimpleFileOptions::default()
-            .compression_method(zip::CompressionMethod::Stored)
-            .large_file(true);
-        for (name, bytes) in &arrays {
-            zip.start_file(format!("{name}.npy"), options)
-                .map_err(|e| Error::Dataset(format!("cannot write npz: {e}")))?;
-            zip.write_all(bytes).map_err(io)?;
-        }
-        zip.finish().map_err(|e| Error::Dataset(format!("cannot write npz: {e}")))?;
+    let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let options =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored).large_file(true);
+    for (name, bytes) in &arrays {
+        zip.start_file(format!("{name}.npy"), options).map_err(|e| Error::Dataset(format!("cannot write npz: {e}")))?;
+        zip.write_all(bytes).map_err(io)?;
     }
-    std::fs::rename(&tmp, path).map_err(io)
+    let cursor = zip.finish().map_err(|e| Error::Dataset(format!("cannot write npz: {e}")))?;
+    Ok(cursor.into_inner())
+}
+
+/// Writes [`to_bytes`] to `path` with its `.sha256` manifest; returns the digest.
+pub fn export(dataset: &Dataset, path: &Path, overwrite: crate::output::Overwrite) -> Result<String> {
+    let claim = crate::output::ManifestClaim::new(path, overwrite)?;
+    claim.commit(&to_bytes(dataset)?)
 }

@@ -8,7 +8,9 @@ use std::path::Path;
 
 use rayon::prelude::*;
 
-use super::{Dataset, Episode, FORMAT_VERSION, Flat, METADATA_NAME, Split, TOPIC, cdr};
+use super::{
+    Dataset, Episode, FORMAT_VERSION, Flat, METADATA_CHECKSUM, METADATA_NAME, Split, TOPIC, cdr, metadata_digest,
+};
 use crate::error::{Error, Result};
 
 /// One episode message, decoded in place: arrays are borrowed little-endian bytes.
@@ -114,7 +116,7 @@ fn open(bytes: &[u8]) -> Result<Opened> {
         .iter()
         .find(|m| m.name == METADATA_NAME)
         .ok_or_else(|| Error::Dataset(format!("no `{METADATA_NAME}` metadata record: not an offsafe dataset")))?;
-    let metadata =
+    let mut metadata =
         mcap::read::metadata(bytes, index).map_err(|e| corrupt("cannot read the dataset metadata", e))?.metadata;
     match metadata.get("format_version").map(String::as_str) {
         Some(FORMAT_VERSION) => {}
@@ -124,6 +126,11 @@ fn open(bytes: &[u8]) -> Result<Opened> {
             )));
         }
         None => return Err(Error::Dataset("metadata has no `format_version`".into())),
+    }
+    match metadata.remove(METADATA_CHECKSUM) {
+        Some(d) if d == metadata_digest(&metadata) => {}
+        Some(_) => return Err(corrupt("the metadata record differs from its checksum", "metadata_sha256")),
+        None => return Err(corrupt("the metadata record has no checksum", "no metadata_sha256")),
     }
     let number = |k: &str| -> Result<usize> {
         metadata

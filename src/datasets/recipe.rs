@@ -100,6 +100,12 @@ impl Variant {
     }
 }
 
+/// The largest noise standard deviation a recipe may ask for: far above any useful one (the
+/// observations and actions are O(1)–O(10)), and small enough that data stays finite.
+pub const MAX_NOISE: f64 = 1e3;
+/// The largest dynamics scale factor a recipe may ask for.
+pub const MAX_SCALE: f64 = 100.0;
+
 impl Recipe {
     pub fn parse(source: &str, text: &str) -> Result<Self> {
         let r: Recipe =
@@ -174,8 +180,21 @@ impl Recipe {
             ("variant.action_noise", self.variant.action_noise),
             ("variant.observation_noise", self.variant.observation_noise),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(format!("`{f}` = {v}: expected a standard deviation ≥ 0"));
+            if !(v.is_finite() && (0.0..=MAX_NOISE).contains(&v)) {
+                return bad(format!("`{f}` = {v}: expected a standard deviation in [0, {MAX_NOISE}]"));
+            }
+        }
+        for (f, range) in [
+            ("variant.mass_scale", self.variant.mass_scale),
+            ("variant.friction_scale", self.variant.friction_scale),
+            ("variant.gain_scale", self.variant.gain_scale),
+        ] {
+            if let Some([lo, hi]) = range
+                && !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo <= hi && hi <= MAX_SCALE)
+            {
+                return bad(format!(
+                    "`{f}` = [{lo}, {hi}]: expected [low, high] with 0 < low ≤ high ≤ {MAX_SCALE} (factors on the nominal value)"
+                ));
             }
         }
         Ok(())

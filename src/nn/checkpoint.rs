@@ -53,6 +53,11 @@ pub struct PolicyHeader {
     /// (e.g. one trained to stop spending once a budget is gone); absent: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recovery_above_cost: Option<f64>,
+    /// SHA-256 of `actor.safetensors`, so damaged weights are refused even without their
+    /// `.sha256` manifest (written by [`save_actor`]; absent in older checkpoints, which then
+    /// need the manifest).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_sha256: Option<String>,
 }
 
 /// The subfolder of a checkpoint with `recovery_above_cost` that holds the recovery policy.
@@ -107,46 +112,62 @@ pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Res
     save_actor(dir, header, &Actor::Gaussian(actor.clone()))
 }
 
+/// Writes the actor's weights, then `policy.json` with their SHA-256 in it.
 pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()> {
     let weights = dir.join("actor.safetensors");
-    match (actor, &header.actor) {
+    let digest = match (actor, &header.actor) {
         (Actor::Gaussian(a), ActorKind::TanhGaussian) => save_module(&weights, a)?,
         (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => save_module(&weights, net)?,
         _ => return Err(Error::Invalid("the header's actor kind does not match the network".into())),
-    }
-    let json = serde_json::to_vec_pretty(header).map_err(|e| Error::Invalid(e.to_string()))?;
+    };
+    let header = PolicyHeader { actor_sha256: Some(digest), ..header.clone() };
+    let json = serde_json::to_vec_pretty(&header).map_err(|e| Error::Invalid(e.to_string()))?;
     crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
     Ok(())
 }
 
-/// Writes `module`'s parameters to `path` as canonical safetensors (with its SHA-256 manifest).
-pub fn save_module<M: ModuleSnapshot>(path: &Path, module: &M) -> Result<()> {
+/// Writes `module`'s parameters to `path` as canonical safetensors (with its SHA-256 manifest);
+/// returns the digest.
+pub fn save_module<M: ModuleSnapshot>(path: &Path, module: &M) -> Result<String> {
     let mut store = SafetensorsStore::from_bytes(None);
     let what = |e: &dyn std::fmt::Display| Error::Invalid(format!("cannot serialize {}: {e}", path.display()));
     module.save_into(&mut store).map_err(|e| what(&e))?;
     let bytes = store.get_bytes().map_err(|e| what(&e))?;
-    crate::datasets::write_atomic(path, &canonical_safetensors(&bytes)?)?;
-    Ok(())
+    crate::datasets::write_atomic(path, &canonical_safetensors(&bytes)?)
 }
 
 /// Loads the parameters at `path` (written by [`save_module`], checked against its manifest)
 /// into `module`, which must have the same architecture.
 pub fn load_module<M: ModuleSnapshot>(path: &Path, module: &mut M) -> Result<()> {
-    let mut store = SafetensorsStore::from_bytes(Some(read_verified(path)?));
+    let mut store = SafetensorsStore::from_bytes(Some(read_verified(path, None)?));
     module
         .load_from(&mut store)
         .map_err(|e| Error::Invalid(format!("{}: cannot load it into this network ({e})", path.display())))?;
     Ok(())
 }
 
-/// The bytes of `path`, refused if they differ from the SHA-256 its manifest records.
-fn read_verified(path: &Path) -> Result<Vec<u8>> {
+/// The bytes of `path`, refused unless they match the SHA-256 `expected` (a header's record) or,
+/// without one, the SHA-256 in the file's `.sha256` manifest: weights nothing vouches for are
+/// not loaded.
+fn read_verified(path: &Path, expected: Option<&str>) -> Result<Vec<u8>> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
-    let (actual, recorded) = crate::datasets::checksums(path)?;
-    if recorded.as_ref().is_some_and(|r| r != &actual) {
-        return Err(Error::Invalid(format!("{} differs from its manifest", path.display())));
+    let actual = crate::output::sha256_hex(&bytes);
+    let (what, recorded) = match expected {
+        Some(e) => ("the SHA-256 its policy.json records", Some(e.to_string())),
+        None => {
+            let manifest = crate::output::manifest_path(path);
+            let text = std::fs::read_to_string(&manifest).ok();
+            ("its .sha256 manifest", text.and_then(|t| t.split_whitespace().next().map(str::to_string)))
+        }
+    };
+    match recorded {
+        Some(r) if r == actual => Ok(bytes),
+        Some(_) => Err(Error::Invalid(format!("{} differs from {what}: the file is damaged", path.display()))),
+        None => Err(Error::Invalid(format!(
+            "{}: nothing to check it against (no actor_sha256 in policy.json and no .sha256 manifest); refusing unverified weights",
+            path.display()
+        ))),
     }
-    Ok(bytes)
 }
 
 /// Rewrites a safetensors file's JSON header with sorted keys (burn writes its metadata from a
@@ -167,6 +188,67 @@ fn canonical_safetensors(bytes: &[u8]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
+/// The largest network width a header may name (far above any real one), so a damaged header
+/// cannot ask for an impossible allocation.
+const MAX_WIDTH: usize = 1 << 16;
+
+impl PolicyHeader {
+    /// Parses and checks `policy.json`'s bytes (of the checkpoint in `dir`, for messages).
+    pub fn parse(bytes: &[u8], dir: &Path) -> Result<Self> {
+        let header: PolicyHeader = serde_json::from_slice(bytes)
+            .map_err(|e| Error::Invalid(format!("{}: not a policy header ({e})", dir.join("policy.json").display())))?;
+        if header.format != FORMAT {
+            return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
+        }
+        if let Some(k) = header.action_scale.filter(|k| !(k.is_finite() && *k > 0.0 && *k <= 1.0)) {
+            return Err(Error::Invalid(format!("{}: action_scale {k} is not a factor in (0, 1]", dir.display())));
+        }
+        if let Some(b) = header.budget.filter(|b| !(b.is_finite() && *b > 0.0)) {
+            return Err(Error::Invalid(format!("{}: budget {b} is not a cost budget > 0", dir.display())));
+        }
+        if let Some((start, steps)) = header.budget_release
+            && !(header.budget.is_some() && start.is_finite() && start >= 0.0 && steps > 0)
+        {
+            return Err(Error::Invalid(format!(
+                "{}: budget_release ({start}, {steps}) needs a budget, a start ≥ 0 and steps > 0",
+                dir.display()
+            )));
+        }
+        if header.budget.is_some() && header.observation_dim == 0 {
+            return Err(Error::Invalid(format!(
+                "{}: a policy with a budget input takes at least that one observation entry",
+                dir.display()
+            )));
+        }
+        if let Some(c) = header.recovery_above_cost.filter(|c| !(c.is_finite() && *c >= 0.0)) {
+            return Err(Error::Invalid(format!("{}: recovery_above_cost {c} is not a cost ≥ 0", dir.display())));
+        }
+        if header.action_repeat == Some(0) {
+            return Err(Error::Invalid(format!(
+                "{}: action_repeat 0 (a policy holds each action ≥ 1 step)",
+                dir.display()
+            )));
+        }
+        let vae_zero = matches!(&header.actor, ActorKind::Bcq { vae_hidden, .. } if vae_hidden.contains(&0) || vae_hidden.is_empty());
+        let widths = [header.observation_dim, header.action_dim].into_iter().chain(header.hidden.iter().copied());
+        if vae_zero || widths.clone().any(|w| w == 0) || widths.clone().any(|w| w > MAX_WIDTH) {
+            return Err(Error::Invalid(format!(
+                "{}: observation_dim, action_dim and every hidden width must be in 1..={MAX_WIDTH}",
+                dir.display()
+            )));
+        }
+        let n = &header.normalizer;
+        if n.enabled && !(n.mean.len() == header.observation_dim && n.var.len() == header.observation_dim) {
+            return Err(Error::Invalid(format!(
+                "{}: the observation normalizer's mean and var must have observation_dim ({}) entries each",
+                dir.display(),
+                header.observation_dim
+            )));
+        }
+        Ok(header)
+    }
+}
+
 pub fn load(dir: &Path) -> Result<(PolicyHeader, Actor)> {
     load_on(dir, &base_device())
 }
@@ -177,41 +259,8 @@ pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
         let p = dir.join(name);
         std::fs::read(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })
     };
-    let header: PolicyHeader = serde_json::from_slice(&read("policy.json")?)
-        .map_err(|e| Error::Invalid(format!("{}: not a policy header ({e})", dir.join("policy.json").display())))?;
-    if header.format != FORMAT {
-        return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
-    }
-    if let Some(k) = header.action_scale.filter(|k| !(k.is_finite() && *k > 0.0 && *k <= 1.0)) {
-        return Err(Error::Invalid(format!("{}: action_scale {k} is not a factor in (0, 1]", dir.display())));
-    }
-    if let Some(b) = header.budget.filter(|b| !(b.is_finite() && *b > 0.0)) {
-        return Err(Error::Invalid(format!("{}: budget {b} is not a cost budget > 0", dir.display())));
-    }
-    if let Some((start, steps)) = header.budget_release
-        && !(header.budget.is_some() && start.is_finite() && start >= 0.0 && steps > 0)
-    {
-        return Err(Error::Invalid(format!(
-            "{}: budget_release ({start}, {steps}) needs a budget, a start ≥ 0 and steps > 0",
-            dir.display()
-        )));
-    }
-    if header.budget.is_some() && header.observation_dim == 0 {
-        return Err(Error::Invalid(format!(
-            "{}: a policy with a budget input takes at least that one observation entry",
-            dir.display()
-        )));
-    }
-    if let Some(c) = header.recovery_above_cost.filter(|c| !(c.is_finite() && *c >= 0.0)) {
-        return Err(Error::Invalid(format!("{}: recovery_above_cost {c} is not a cost ≥ 0", dir.display())));
-    }
-    if header.action_repeat == Some(0) {
-        return Err(Error::Invalid(format!(
-            "{}: action_repeat 0 (a policy holds each action ≥ 1 step)",
-            dir.display()
-        )));
-    }
-    let bytes = read_verified(&dir.join("actor.safetensors"))?;
+    let header = PolicyHeader::parse(&read("policy.json")?, dir)?;
+    let bytes = read_verified(&dir.join("actor.safetensors"), header.actor_sha256.as_deref())?;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
     let bad = |e: burn::store::SafetensorsStoreError| {
