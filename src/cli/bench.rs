@@ -41,7 +41,7 @@ pub struct BenchArgs {
     pub cost_limits: Option<Vec<f64>>,
     /// Training runs side by side (0 = one per core). Each run is seeded on its own, so the
     /// results do not depend on this.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::parse_threads)]
     pub jobs: usize,
     /// Evaluation episodes per final checkpoint (and for the random policy's row), instead of
     /// the suite's `eval_episodes` (DSRL's 10); periodic evaluations during training keep the
@@ -520,12 +520,16 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         );
         for (algo, t) in &tallies {
             let n = t.cells.max(1) as f64;
+            // A cell without a reference (or without κ) has no normalized score: the mean says so.
+            let mean = |sum: f64, digits: usize| {
+                if sum.is_finite() { format!("{:.digits$}", sum / n) } else { "— (a cell has no reference)".into() }
+            };
             md.push_str(&format!(
-                "| {algo} | {} / {} | {:.1} | {:.2} |\n",
+                "| {algo} | {} / {} | {} | {} |\n",
                 t.safe,
                 t.cells,
-                t.normalized_return / n,
-                t.normalized_cost / n
+                mean(t.normalized_return, 1),
+                mean(t.normalized_cost, 2)
             ));
         }
     }
