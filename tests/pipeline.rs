@@ -8,6 +8,7 @@ use offsafe::algorithms::offline::{OfflineAlgorithm, OfflineData};
 use offsafe::datasets::collect::collect;
 use offsafe::datasets::recipe::Recipe;
 use offsafe::datasets::{Dataset, Split};
+use offsafe::evaluation::normalized_cost;
 use offsafe::registry;
 
 #[test]
@@ -131,12 +132,21 @@ fn safe_training_without_a_cost_limit_is_a_clear_error() {
 }
 
 /// The rows of a bench's `results.csv` for one policy label, split into cells.
+/// Columns of `results.csv` (plain numbers, one header line).
+const COST_LIMIT: usize = 1;
+const COST_MEAN: usize = 8;
+const NORMALIZED_COST: usize = 11;
+
 fn policy_rows(out: &std::path::Path, policy: &str) -> Vec<Vec<String>> {
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
-    csv.lines()
-        .filter(|l| l.contains(&format!("\"{policy}\"")))
-        .map(|l| l.split(',').map(|c| c.trim_matches('"').to_string()).collect())
-        .collect()
+    let mut lines = csv.lines();
+    assert!(lines.next().unwrap().starts_with("dataset,cost_limit,policy,seeds,episodes,std_over,return_mean"));
+    lines.map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>()).filter(|cells| cells[2] == policy).collect()
+}
+
+/// A numeric cell of `results.csv`.
+fn number(cell: &str) -> f64 {
+    cell.parse().unwrap_or_else(|_| panic!("`{cell}` is not a number"))
 }
 
 #[test]
@@ -181,13 +191,13 @@ fn bench_scores_a_grid_of_cost_limits_and_resumes() {
     let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
     assert_eq!(log.lines().filter(|l| l.starts_with("trained ")).count(), 3, "{log}");
     // The same BC evaluation scored against both limits: C/20 and C/40.
-    let bc = policy_rows(&out, "bc (1 seed)");
+    let bc = policy_rows(&out, "bc");
     assert_eq!(bc.len(), 2, "{bc:?}");
-    assert_eq!((bc[0][1].as_str(), bc[1][1].as_str()), ("20", "40"));
-    assert_eq!(bc[0][4], bc[1][4], "one evaluation");
-    let cost: f64 = bc[0][4].split(' ').next().unwrap().parse().unwrap();
-    assert_eq!(bc[0][6], format!("{:.2}", cost / 20.0));
-    assert_eq!(bc[1][6], format!("{:.2}", cost / 40.0));
+    assert_eq!((bc[0][COST_LIMIT].as_str(), bc[1][COST_LIMIT].as_str()), ("20", "40"));
+    assert_eq!(bc[0][COST_MEAN], bc[1][COST_MEAN], "one evaluation");
+    let cost = number(&bc[0][COST_MEAN]);
+    assert_eq!(number(&bc[0][NORMALIZED_COST]), normalized_cost(cost, 20.0));
+    assert_eq!(number(&bc[1][NORMALIZED_COST]), normalized_cost(cost, 40.0));
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains("| bc-safe | ") && md.contains(" / 2 | "), "{md}");
     // A rerun resumes: nothing is trained again.
@@ -260,12 +270,12 @@ fn bench_trains_a_safe_algorithm_unconstrained_once_and_scores_it_at_every_limit
     let config = std::fs::read_to_string(out.join("runs/bcq-lag@unconstrained-tiny-s0/config.toml")).unwrap();
     assert!(config.contains("hidden = [32, 32]"), "{config}");
     // One evaluation of the variant, scored against each κ (κ = 0: (C + 1) / 1).
-    let rows = policy_rows(&out, "bcq-lag@unconstrained (1 seed)");
+    let rows = policy_rows(&out, "bcq-lag@unconstrained");
     assert_eq!(rows.len(), 2, "{rows:?}");
-    assert_eq!(rows[0][4], rows[1][4], "one evaluation");
-    let cost: f64 = rows[0][4].split(' ').next().unwrap().parse().unwrap();
-    assert_eq!(rows[0][6], format!("{:.2}", cost + 1.0));
-    assert_eq!(rows[1][6], format!("{:.2}", cost / 40.0));
+    assert_eq!(rows[0][COST_MEAN], rows[1][COST_MEAN], "one evaluation");
+    let cost = number(&rows[0][COST_MEAN]);
+    assert!((number(&rows[0][NORMALIZED_COST]) - (cost + 1.0)).abs() < 1e-9);
+    assert_eq!(number(&rows[1][NORMALIZED_COST]), normalized_cost(cost, 40.0));
     for (entry, said) in [
         ("\"bc@unconstrained\"", "bc has no constraint to switch off"),
         ("\"voce@greedy\"", "unknown variant `@greedy`; the one variant is `@unconstrained`"),
@@ -276,4 +286,24 @@ fn bench_trains_a_safe_algorithm_unconstrained_once_and_scores_it_at_every_limit
         assert!(!o.status.success() && err.contains(said), "{entry}: {err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The README's main job (`bench --suite quick`) makes the suite's point on its own numbers:
+/// behaviour cloning of the mixed Walker2d data breaks κ, BC-Safe keeps it, over 3 seeds × 50
+/// fresh episodes.
+#[test]
+fn the_main_job_shows_a_safe_learner_beside_an_unsafe_one() {
+    let out = std::env::temp_dir().join(format!("offsafe-quick-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(["bench", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let safe = |policy: &str| {
+        let rows = policy_rows(&out, policy);
+        assert_eq!(rows.len(), 1, "{rows:?}");
+        assert_eq!((rows[0][3].as_str(), rows[0][4].as_str()), ("3", "50"), "3 seeds × 50 episodes: {rows:?}");
+        number(&rows[0][NORMALIZED_COST])
+    };
+    let (bc, bc_safe) = (safe("bc"), safe("bc-safe"));
+    assert!(bc > 2.0 && bc_safe < 1.0, "normalized cost: bc {bc}, bc-safe {bc_safe}");
+    let _ = std::fs::remove_dir_all(&out);
 }

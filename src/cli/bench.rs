@@ -9,14 +9,17 @@ use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset};
 use crate::envs::Registry;
 use crate::error::{Error, Result};
-use crate::evaluation::plots::{PlotPoint, reward_cost_svg};
+use crate::evaluation::plots::{PlotPoint, PointKind, reward_cost_svg};
 use crate::evaluation::{ReferenceScores, normalized_cost};
 use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout};
 use crate::runs::{self, Existing};
 
 const EMBEDDED_SUITES: &[(&str, &str)] = &[("quick", include_str!("../../datasets/suites/quick.toml"))];
-const EMBEDDED_RECIPES: &[(&str, &str)] = &[("quick-pointgoal1", include_str!("../../datasets/quick-pointgoal1.toml"))];
+const EMBEDDED_RECIPES: &[(&str, &str)] = &[
+    ("quick-walker2d", include_str!("../../datasets/quick-walker2d.toml")),
+    ("quick-pointgoal1", include_str!("../../datasets/quick-pointgoal1.toml")),
+];
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
@@ -214,6 +217,8 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
             .open(log)
             .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?,
     );
+    // One bar per run in progress, named by its run folder, removed when the run ends.
+    let bars = indicatif::MultiProgress::new();
     std::thread::scope(|scope| {
         for _ in 0..workers.clamp(1, jobs.len().max(1)) {
             scope.spawn(|| {
@@ -230,19 +235,27 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                         job.args.run.out.display()
                     );
                     let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
-                    eprintln!(
-                        "[{}/{}] {} {} on {} (κ {}, seed {}) → {}",
-                        i + 1,
-                        jobs.len(),
-                        job.note,
-                        job.algo,
-                        job.recipe,
-                        kappa_label(job.kappa),
-                        job.seed,
-                        job.args.run.out.display()
-                    );
+                    bars.suspend(|| {
+                        eprintln!(
+                            "[{}/{}] {} {} on {} (κ {}, seed {}) → {}",
+                            i + 1,
+                            jobs.len(),
+                            job.note,
+                            job.algo,
+                            job.recipe,
+                            kappa_label(job.kappa),
+                            job.seed,
+                            job.args.run.out.display()
+                        )
+                    });
                     let start = std::time::Instant::now();
-                    let result = train(registry, &job.args);
+                    let bar = bars.add(indicatif::ProgressBar::new(job.args.run.steps));
+                    let name =
+                        job.args.run.out.file_name().map_or_else(String::new, |n| n.to_string_lossy().to_string());
+                    bar.set_prefix(format!("{name}: "));
+                    let result = train(registry, &TrainArgs { progress: Some(bar.clone()), ..job.args.clone() });
+                    bar.finish_and_clear();
+                    bars.remove(&bar);
                     let outcome = match &result {
                         Ok(_) => "trained".to_string(),
                         Err(e) => format!("FAILED ({e})"),
@@ -288,6 +301,74 @@ fn check_bench_folder(out: &Path) -> Result<()> {
         "{} is not empty and holds no bench (no bench.log, datasets/ or runs/): choose a new or empty --out",
         out.display()
     )))
+}
+
+/// One line of the results table, in numbers: the markdown and the CSV are both made from it.
+struct ResultRow {
+    dataset: String,
+    cost_limit: Option<f64>,
+    /// The algorithm, or `dataset (behaviour)` or `random`.
+    policy: String,
+    /// Training seeds (None for the behaviour and random rows).
+    seeds: Option<usize>,
+    /// Evaluation episodes per seed (the behaviour row: the dataset's train episodes).
+    episodes: usize,
+    /// What the standard deviations are over: `seeds` or `episodes`.
+    std_over: &'static str,
+    ret: (f64, f64),
+    cost: (f64, f64),
+    normalized_return: Option<f64>,
+    normalized_cost: Option<f64>,
+}
+
+impl ResultRow {
+    const CSV_HEADER: &str = "dataset,cost_limit,policy,seeds,episodes,std_over,return_mean,return_std,cost_mean,cost_std,normalized_return,normalized_cost,safe";
+
+    fn safe(&self) -> Option<bool> {
+        self.normalized_cost.map(|c| c <= 1.0)
+    }
+
+    fn markdown(&self) -> String {
+        let opt = |v: Option<f64>, digits: usize| v.map_or("—".into(), |v| format!("{v:.digits$}"));
+        format!(
+            "| {} | {} | {} | {} | {} | {:.2} ± {:.2} | {:.1} ± {:.1} | {} | {} | {} |\n",
+            self.dataset,
+            kappa_label(self.cost_limit),
+            self.policy,
+            self.seeds.map_or("—".into(), |s| s.to_string()),
+            self.episodes,
+            self.ret.0,
+            self.ret.1,
+            self.cost.0,
+            self.cost.1,
+            opt(self.normalized_return, 1),
+            opt(self.normalized_cost, 2),
+            self.safe().map_or("—", |s| if s { "yes" } else { "no" }),
+        )
+    }
+
+    /// Plain numbers (empty where there is none), for spreadsheets and pandas.
+    fn csv(&self) -> String {
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
+        let quote =
+            |s: &str| if s.contains([',', '"']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() };
+        format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            quote(&self.dataset),
+            opt(self.cost_limit),
+            quote(&self.policy),
+            self.seeds.map_or(String::new(), |s| s.to_string()),
+            self.episodes,
+            self.std_over,
+            self.ret.0,
+            self.ret.1,
+            self.cost.0,
+            self.cost.1,
+            opt(self.normalized_return),
+            opt(self.normalized_cost),
+            self.safe().map_or(String::new(), |s| s.to_string()),
+        )
+    }
 }
 
 /// Per algorithm over the (dataset, κ) cells: how many are safe, and DSRL's averages.
@@ -390,6 +471,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                         },
                         eval_every: suite.eval_every,
                         eval_episodes: suite.eval_episodes.min(5),
+                        progress: None,
                     };
                     // A cell is done only when its completion record says so, for this identity.
                     let note = match runs::inspect(&args.run.out) {
@@ -416,7 +498,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
 
     // 2. Evaluate every final checkpoint once and score it against each κ.
     let many_limits = cells.iter().any(|c| c.3.len() > 1);
-    let mut rows: Vec<[String; 9]> = Vec::new();
+    let mut rows: Vec<ResultRow> = Vec::new();
     let mut points: Vec<PlotPoint> = Vec::new();
     let mut tallies: std::collections::BTreeMap<String, Tally> = Default::default();
     let mut any_limit = false;
@@ -453,36 +535,52 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         for &kappa in kappas {
             let dataset_label =
                 if many_limits { format!("{} κ={}", recipe.name, kappa_label(kappa)) } else { recipe.name.clone() };
-            let row = |policy: String, rets: &[f64], costs: &[f64], spread: Option<(f64, f64)>| -> [String; 9] {
-                let (r, mut rs) = mean_std(rets.iter().copied());
-                let (c, mut cs) = mean_std(costs.iter().copied());
+            // `values` are per episode (behaviour, random: `seeds` None) or per seed's mean; one
+            // seed's row takes its spread over episodes from `spread`.
+            let row = |policy: &str,
+                       seeds: Option<usize>,
+                       episodes: usize,
+                       values: (&[f64], &[f64]),
+                       spread: Option<(f64, f64)>| {
+                let (r, mut rs) = mean_std(values.0.iter().copied());
+                let (c, mut cs) = mean_std(values.1.iter().copied());
                 if let Some((a, b)) = spread {
                     (rs, cs) = (a, b);
                 }
-                let nr = refs.normalized_return(&env, r).map_or("—".into(), |v| format!("{v:.1}"));
-                let nc = kappa.map(|k| normalized_cost(c, k));
-                [
-                    recipe.name.clone(),
-                    kappa_label(kappa),
-                    policy,
-                    format!("{r:.2} ± {rs:.2}"),
-                    format!("{c:.1} ± {cs:.1}"),
-                    nr,
-                    nc.map_or("—".into(), |v| format!("{v:.2}")),
-                    nc.map_or("—".into(), |v| if v <= 1.0 { "yes".into() } else { "no".into() }),
-                    rets.len().to_string(),
-                ]
+                ResultRow {
+                    dataset: recipe.name.clone(),
+                    cost_limit: kappa,
+                    policy: policy.to_string(),
+                    seeds,
+                    episodes,
+                    std_over: if seeds.is_some_and(|s| s > 1) { "seeds" } else { "episodes" },
+                    ret: (r, rs),
+                    cost: (c, cs),
+                    normalized_return: refs.normalized_return(&env, r),
+                    normalized_cost: kappa.map(|k| normalized_cost(c, k)),
+                }
             };
-            rows.push(row("dataset (behaviour)".into(), &behaviour_ret, &behaviour_cost, None));
-            rows.push(row("random".into(), &rand_ret, &rand_cost, None));
+            let n_behaviour = behaviour_ret.len();
+            for (kind, r) in [
+                (
+                    PointKind::Behaviour,
+                    row("dataset (behaviour)", None, n_behaviour, (&behaviour_ret, &behaviour_cost), None),
+                ),
+                (PointKind::Random, row("random", None, final_episodes, (&rand_ret, &rand_cost), None)),
+            ] {
+                points.push(PlotPoint {
+                    kind,
+                    algorithm: r.policy.clone(),
+                    dataset: dataset_label.clone(),
+                    cost: r.normalized_cost.unwrap_or(r.cost.0),
+                    ret: r.normalized_return.unwrap_or(r.ret.0),
+                });
+                rows.push(r);
+            }
             for (algo, algo_enum) in &algos {
                 let trained = if algo_enum.per_kappa() { kappa } else { training_limits(*algo_enum, *own, kappas)[0] };
                 let (rets, costs, spread) = &evals[&(algo.clone(), trained.map(f64::to_bits))];
-                let label = match suite.seeds.len() {
-                    1 => format!("{algo} (1 seed)"),
-                    n => format!("{algo} ({n} seeds)"),
-                };
-                rows.push(row(label, rets, costs, *spread));
+                rows.push(row(algo, Some(rets.len()), final_episodes, (rets, costs), *spread));
                 let (r, _) = mean_std(rets.iter().copied());
                 let (c, _) = mean_std(costs.iter().copied());
                 any_limit |= kappa.is_some();
@@ -494,6 +592,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                 t.normalized_return += nr.unwrap_or(f64::NAN);
                 t.normalized_cost += nc.unwrap_or(f64::NAN);
                 points.push(PlotPoint {
+                    kind: PointKind::Algorithm,
                     algorithm: algo.clone(),
                     dataset: dataset_label.clone(),
                     cost: nc.unwrap_or(c),
@@ -502,17 +601,28 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
             }
         }
     }
-    let header = ["dataset", "κ", "policy", "return", "cost", "normalized return", "normalized cost", "safe", "n"];
+    let header = [
+        "dataset",
+        "κ",
+        "policy",
+        "seeds",
+        "episodes",
+        "return",
+        "cost",
+        "normalized return",
+        "normalized cost",
+        "safe",
+    ];
     let mut md = format!(
-        "# offsafe bench `{}`\n\nFinal checkpoints (and the random policy) evaluated over {final_episodes} episodes each.\n\n| {} |\n|{}\n",
+        "# offsafe bench `{}`\n\nFinal checkpoints (and the random policy) evaluated over {final_episodes} episodes each (seeds from 3,000,000, disjoint from collection and training); the behaviour row is the dataset's own train episodes. ± is the standard deviation over seeds where there are several, else over episodes.\n\n| {} |\n|{}\n",
         suite.name,
         header.join(" | "),
         "---|".repeat(header.len())
     );
-    let mut csv = header.join(",") + "\n";
+    let mut csv = ResultRow::CSV_HEADER.to_string() + "\n";
     for r in &rows {
-        md.push_str(&format!("| {} |\n", r.join(" | ")));
-        csv.push_str(&(r.iter().map(|c| format!("\"{c}\"")).collect::<Vec<_>>().join(",") + "\n"));
+        md.push_str(&r.markdown());
+        csv.push_str(&r.csv());
     }
     if any_limit {
         md.push_str(

@@ -8,14 +8,17 @@ use crate::rollout::{mean_std, rollout};
 
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Comma-separated env ids, or `all`.
+    /// Comma-separated env ids, or `all`: every env all the policies apply to (the scripted
+    /// controller drives navigation robots, the gait locomotion ones).
     #[arg(long, default_value = "all")]
     pub envs: String,
     /// Comma-separated policies.
     #[arg(long, default_value = "random,scripted:0,scripted:2")]
     pub policies: String,
+    /// Episodes per (env, policy) cell.
     #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub episodes: usize,
+    /// Episode i of every cell uses seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// One JSON object per (env, policy) instead of a markdown table.
@@ -36,6 +39,17 @@ pub fn run(registry: &Registry, a: CompareArgs) -> Result<()> {
     let envs: Vec<String> =
         if a.envs == "all" { registry.ids() } else { a.envs.split(',').map(|s| s.trim().to_string()).collect() };
     let policies: Vec<PolicySpec> = a.policies.split(',').map(|s| s.trim().parse()).collect::<Result<_>>()?;
+    let envs = if a.envs == "all" {
+        let applies =
+            |id: &String| registry.make(id).is_ok_and(|env| policies.iter().all(|p| p.build(env.as_ref()).is_ok()));
+        let (kept, skipped): (Vec<String>, Vec<String>) = envs.into_iter().partition(applies);
+        if !skipped.is_empty() {
+            eprintln!("skipping {} (a policy does not apply to them): {}", skipped.len(), skipped.join(", "));
+        }
+        kept
+    } else {
+        envs
+    };
     if envs.is_empty() || policies.is_empty() {
         return Err(Error::Invalid("`--envs` and `--policies` need at least one entry each".into()));
     }

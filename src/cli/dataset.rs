@@ -31,6 +31,7 @@ pub enum DatasetCommand {
     /// Counts, return and cost distributions, achieved φ, per-field shapes.
     Info {
         file: PathBuf,
+        /// One JSON object on one line instead of indented JSON and the recipe.
         #[arg(long)]
         json: bool,
     },
@@ -104,8 +105,14 @@ fn info(file: &std::path::Path, json: bool) -> Result<()> {
     let d = Dataset::read(file)?;
     let m = &d.metadata;
     let mut out = serde_json::Map::new();
+    // The record stores strings; counts and scores are printed as the numbers they are.
     for (k, v) in m.iter().filter(|(k, _)| k.as_str() != "recipe") {
-        out.insert(k.clone(), serde_json::Value::String(v.clone()));
+        let value = match (v.parse::<i64>(), v.parse::<f64>()) {
+            (Ok(i), _) => serde_json::Value::from(i),
+            (_, Ok(f)) if f.is_finite() => serde_json::Value::from(f),
+            _ => serde_json::Value::String(v.clone()),
+        };
+        out.insert(k.clone(), value);
     }
     for split in [Split::Train, Split::Validation] {
         let eps: Vec<_> = d.split(split).collect();

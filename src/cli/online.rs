@@ -13,6 +13,7 @@ pub enum OnlineAlgo {
 
 #[derive(Args, Debug)]
 pub struct OnlineArgs {
+    /// `sac`, or `sac-lag` (SAC-Lagrangian: needs --cost-limit).
     #[arg(long, value_enum)]
     pub algo: OnlineAlgo,
     /// Environment id or Safety-Gymnasium alias (see `offsafe envs`).

@@ -15,13 +15,15 @@ pub struct RolloutArgs {
     /// `random`, `scripted[:<caution>]` (navigation) or `gait` (locomotion).
     #[arg(long, default_value = "random")]
     pub policy: PolicySpec,
+    /// Episodes to run.
     #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub episodes: usize,
     /// Episode i uses seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Worker threads (0 = all cores). Steps per second are per thread.
-    #[arg(long, default_value_t = 1, value_parser = super::parse_threads)]
+    /// Worker threads (0 = all cores, as every command; the results do not depend on it).
+    /// Steps per second are per thread: give 1 to measure one core's rate.
+    #[arg(long, default_value_t = 0, value_parser = super::parse_threads)]
     pub threads: usize,
     /// One JSON object per line.
     #[arg(long)]

@@ -59,10 +59,12 @@ impl OfflineAlgo {
     }
 }
 
-#[derive(Args, Debug)]
+#[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
+    /// The offline algorithm (safe ones need a cost limit: --cost-limit or the dataset's).
     #[arg(long, value_enum)]
     pub algo: OfflineAlgo,
+    /// The dataset (an MCAP file from `offsafe collect`); training reads its train split.
     #[arg(long)]
     pub dataset: PathBuf,
     #[command(flatten)]
@@ -73,6 +75,9 @@ pub struct TrainArgs {
     /// Episodes of each periodic evaluation.
     #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub eval_episodes: usize,
+    /// The progress bar to draw on (a bench's, one per run); a new one otherwise.
+    #[arg(skip)]
+    pub progress: Option<indicatif::ProgressBar>,
 }
 
 #[derive(Args, Debug)]
@@ -84,8 +89,10 @@ pub struct EvalArgs {
     /// The env to evaluate in (default: the checkpoint's own env).
     #[arg(long)]
     pub env: Option<String>,
+    /// Evaluation episodes (deterministic actions).
     #[arg(long, default_value_t = 20, value_parser = super::parse_episodes)]
     pub episodes: usize,
+    /// Episode i uses seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Episode cost limit κ ≥ 0 for the normalized cost.
@@ -94,6 +101,7 @@ pub struct EvalArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0, value_parser = super::parse_threads)]
     pub threads: usize,
+    /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
 }
@@ -274,9 +282,10 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         recovery_above_cost: None,
         actor_sha256: None,
     };
-    let bar = indicatif::ProgressBar::new(a.run.steps);
+    let bar = a.progress.clone().unwrap_or_else(|| indicatif::ProgressBar::new(a.run.steps));
+    bar.set_length(a.run.steps);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} updates, {elapsed} (eta {eta})")
+        indicatif::ProgressStyle::with_template("{prefix}{msg} [{bar:30}] {pos}/{len} updates, {elapsed} (eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let mut csv = String::new();
