@@ -1,0 +1,60 @@
+//! The documentation: every relative link in the README and `docs/` resolves, and the pages
+//! state what is true rather than when it was found.
+
+use std::path::{Path, PathBuf};
+
+/// The markdown pages a user reads first.
+fn pages() -> Vec<PathBuf> {
+    let mut pages = vec![PathBuf::from("README.md"), PathBuf::from("results/README.md")];
+    for e in std::fs::read_dir("docs").unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "md") {
+            pages.push(p);
+        }
+    }
+    pages
+}
+
+/// The targets of `[text](target)` links in `text`.
+fn links(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut rest = text;
+    while let Some(i) = rest.find("](") {
+        rest = &rest[i + 2..];
+        if let Some(end) = rest.find(')') {
+            out.push(rest[..end].to_string());
+        }
+    }
+    out
+}
+
+#[test]
+fn every_relative_link_resolves() {
+    let mut broken = Vec::new();
+    for page in pages() {
+        let text = std::fs::read_to_string(&page).unwrap();
+        for link in links(&text) {
+            if link.contains("://") || link.starts_with('#') {
+                continue;
+            }
+            let target = link.split('#').next().unwrap();
+            let path = page.parent().unwrap_or(Path::new("")).join(target);
+            if !path.exists() {
+                broken.push(format!("{}: {link}", page.display()));
+            }
+        }
+    }
+    assert!(broken.is_empty(), "broken links: {broken:?}");
+}
+
+#[test]
+fn the_readme_is_a_short_page_and_no_page_narrates_its_history() {
+    let readme = std::fs::read_to_string("README.md").unwrap();
+    assert!(readme.len() <= 12 * 1024, "README.md is {} bytes", readme.len());
+    for page in pages().into_iter().filter(|p| !p.starts_with("results")) {
+        let text = std::fs::read_to_string(&page).unwrap().to_lowercase();
+        for word in ["session", "shared/specs"] {
+            assert!(!text.contains(word), "{} mentions `{word}`", page.display());
+        }
+    }
+}
