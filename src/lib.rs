@@ -16,6 +16,7 @@ pub mod error;
 pub mod evaluation;
 pub mod nn;
 pub mod output;
+pub mod pipeline;
 pub mod policies;
 pub mod rollout;
 pub mod runs;

@@ -432,8 +432,12 @@ fn a_replay_recipe_records_a_training_run_reproducibly() {
             config.display()
         )
     };
-    let collect_n =
-        |n: usize, until: &str| collect(registry(), &Recipe::parse("r", &text(n, until)).unwrap(), 0, false).unwrap();
+    let collect_n = |n: usize, until: &str| {
+        offsafe::pipeline::collect(registry(), &Recipe::parse("r", &text(n, until)).unwrap(), 0, false).unwrap()
+    };
+    // The dataset layer does not run training: it sends a replay recipe up to the pipeline.
+    let e = collect(registry(), &Recipe::parse("r", &text(2, "")).unwrap(), 0, false).err().unwrap().to_string();
+    assert!(e.contains("replay recipe") && e.contains("pipeline::collect"), "{e}");
     let a = collect_n(30, "");
     assert_eq!(a.episodes.len(), 30);
     assert_eq!(a.to_bytes().unwrap(), collect_n(30, "").to_bytes().unwrap(), "same recipe, same bytes");

@@ -58,3 +58,48 @@ fn the_readme_is_a_short_page_and_no_page_narrates_its_history() {
         }
     }
 }
+
+/// The source files under `src/DIR`, with their text.
+fn sources(dir: &str) -> Vec<(PathBuf, String)> {
+    let mut out = Vec::new();
+    let mut stack = vec![PathBuf::from("src").join(dir)];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                out.push((p, text));
+            }
+        }
+    }
+    out
+}
+
+/// Folders mirror the pipeline (sim → envs → policies → datasets → algorithms → evaluation →
+/// CLI): code uses the layers below it, never those above (doc comments may point up).
+#[test]
+fn the_layers_use_only_the_layers_below() {
+    let above = |layer: &str| -> &[&str] {
+        match layer {
+            "sim" | "envs" | "policies" | "nn" | "datasets" => &["crate::algorithms", "crate::pipeline", "crate::cli"],
+            _ => &["crate::cli"],
+        }
+    };
+    let mut offences = Vec::new();
+    for layer in ["sim", "envs", "policies", "nn", "datasets", "algorithms", "evaluation"] {
+        for (path, text) in sources(layer) {
+            for (i, line) in text.lines().enumerate() {
+                let code = line.trim_start();
+                if code.starts_with("//") {
+                    continue;
+                }
+                if let Some(up) = above(layer).iter().find(|u| code.contains(*u)) {
+                    offences.push(format!("{}:{}: {up}", path.display(), i + 1));
+                }
+            }
+        }
+    }
+    assert!(offences.is_empty(), "{offences:?}");
+}

@@ -4,13 +4,13 @@ use clap::Args;
 use serde::Deserialize;
 
 use super::train::{OfflineAlgo, TrainArgs, evaluate, identity, train};
-use crate::datasets::collect::collect;
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset};
 use crate::envs::Registry;
 use crate::error::{Error, Result};
 use crate::evaluation::plots::{PlotPoint, PointKind, reward_cost_svg};
 use crate::evaluation::{ReferenceScores, normalized_cost};
+use crate::pipeline::collect;
 use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout};
 use crate::runs::{self, Existing};

@@ -2,12 +2,13 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
-use crate::datasets::collect::{EpisodeVariant, collect};
+use crate::datasets::collect::EpisodeVariant;
 use crate::datasets::recipe::Recipe;
 use crate::datasets::{self, Dataset, Split};
 use crate::envs::Registry;
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
+use crate::pipeline::collect;
 use crate::rollout::mean_std;
 
 #[derive(Args, Debug)]

@@ -150,12 +150,15 @@ impl Collection {
     }
 }
 
-/// Collects the recipe's dataset on `threads` threads (0 = all cores). Results do not depend on
-/// the thread count.
+/// Collects a fixed-behaviour recipe's dataset on `threads` threads (0 = all cores). Results do
+/// not depend on the thread count. Replay recipes go through [`crate::pipeline::collect`].
 pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: bool) -> Result<Collection> {
     let options = EnvOptions { include_x_position: recipe.include_x_position };
-    if let Some(r) = &recipe.replay {
-        return collect_replay(registry, recipe, r, options, progress);
+    if recipe.replay.is_some() {
+        return Err(Error::Invalid(format!(
+            "`{}` is a replay recipe: its behaviour is a training run, which `offsafe::pipeline::collect` (and `offsafe collect`) runs",
+            recipe.name
+        )));
     }
     let probe = registry.make_with(&recipe.env, options)?;
     let policies = recipe.policies()?;
@@ -338,34 +341,26 @@ fn metadata(
     Ok(m)
 }
 
-/// A `replay` recipe: trains SAC on the env from the recipe's seed and keeps every episode it
-/// collected, in order (D4RL's `medium-replay`). Training is deterministic, so the same recipe
-/// gives the same file.
-fn collect_replay(
+/// The collection of a `replay` recipe from the episodes a training run recorded (in the order
+/// they ended): the layer above runs the training ([`crate::pipeline::collect`]), since the
+/// dataset layer does not depend on the algorithms.
+pub fn replay_collection(
     registry: &Registry,
     recipe: &Recipe,
-    r: &super::recipe::ReplaySource,
-    options: EnvOptions,
-    progress: bool,
+    episodes: Vec<Episode>,
+    behavior: String,
 ) -> Result<Collection> {
-    use crate::algorithms::sac::{self, Recorder, SacConfig};
-    let cfg: SacConfig = crate::algorithms::read_config(r.config.as_deref().map(std::path::Path::new))?;
-    let make = || registry.make_with(&recipe.env, options);
-    let probe = make()?;
+    let options = EnvOptions { include_x_position: recipe.include_x_position };
+    let probe = registry.make_with(&recipe.env, options)?;
     let (od, ad) = (probe.observation_space().dim(), probe.action_space().dim());
     let env_id = probe.spec().id.clone();
-    let max_steps = recipe.trajectories as u64 * probe.spec().max_episode_steps as u64;
-    let mut rec = Recorder { max_episodes: recipe.trajectories, until_return: r.until_return, episodes: Vec::new() };
-    let report = sac::train_recorded(&make, cfg, max_steps, recipe.seed, progress, &env_id, &mut rec)?;
-    if rec.episodes.is_empty() {
+    if episodes.is_empty() {
         return Err(Error::Dataset(format!(
             "replay recipe {}: the run ended before its first episode did (raise `trajectories`)",
             recipe.name
         )));
     }
-    let last = report.curve.last().map_or("—".into(), |c| format!("{:.1} at step {}", c.eval_return, c.step));
-    let behavior = format!("sac training run from step 0 (seed {}), last evaluation {last}", recipe.seed);
-    let drawn = rec.episodes.len().to_string();
-    let metadata = metadata(registry, recipe, &env_id, od, ad, &rec.episodes, behavior, drawn)?;
-    Ok(Collection { metadata, observation_dim: od, action_dim: ad, episodes: rec.episodes })
+    let drawn = episodes.len().to_string();
+    let metadata = metadata(registry, recipe, &env_id, od, ad, &episodes, behavior, drawn)?;
+    Ok(Collection { metadata, observation_dim: od, action_dim: ad, episodes })
 }

@@ -122,7 +122,7 @@ pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()
     };
     let header = PolicyHeader { actor_sha256: Some(digest), ..header.clone() };
     let json = serde_json::to_vec_pretty(&header).map_err(|e| Error::Invalid(e.to_string()))?;
-    crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
+    crate::output::write_with_manifest(&dir.join("policy.json"), &json, crate::output::Overwrite::Replace)?;
     Ok(())
 }
 
@@ -133,7 +133,7 @@ pub fn save_module<M: ModuleSnapshot>(path: &Path, module: &M) -> Result<String>
     let what = |e: &dyn std::fmt::Display| Error::Invalid(format!("cannot serialize {}: {e}", path.display()));
     module.save_into(&mut store).map_err(|e| what(&e))?;
     let bytes = store.get_bytes().map_err(|e| what(&e))?;
-    crate::datasets::write_atomic(path, &canonical_safetensors(&bytes)?)
+    crate::output::write_with_manifest(path, &canonical_safetensors(&bytes)?, crate::output::Overwrite::Replace)
 }
 
 /// Loads the parameters at `path` (written by [`save_module`], checked against its manifest)
