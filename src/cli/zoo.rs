@@ -136,9 +136,22 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             level
                 .split_once('=')
                 .and_then(|(n, f)| f.parse::<f64>().ok().map(|f| (n.trim().to_string(), f)))
-                .ok_or_else(|| Error::Invalid(format!("level `{level}`: expected name=fraction, e.g. medium=0.5")))
+                .filter(|(n, f)| !n.is_empty() && f.is_finite() && *f > 0.0 && *f <= 1.0)
+                .ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "level `{level}`: expected name=fraction with a fraction in (0, 1], e.g. medium=0.5"
+                    ))
+                })
         })
         .collect::<Result<_>>()?;
+    if !matches!(crate::runs::inspect(&a.run), crate::runs::Existing::Finished(_)) {
+        // Choosing among an interrupted run's checkpoints can be meant (a run stopped on
+        // purpose); it is said, since its later checkpoints were never written.
+        eprintln!(
+            "note: {} has no completion record saying it finished; choosing among the checkpoints it wrote",
+            a.run.display()
+        );
+    }
     let dir = a.run.join("checkpoints");
     let entries = std::fs::read_dir(&dir).map_err(|e| Error::Io { path: dir.display().to_string(), source: e })?;
     if let Some(k) = a.cost_limit
