@@ -5,6 +5,7 @@ mod compare;
 mod dataset;
 mod envs;
 mod online;
+mod references;
 mod rollout;
 mod train;
 mod zoo;
@@ -49,6 +50,9 @@ pub enum Command {
     Zoo(zoo::ZooArgs),
     /// Run a benchmark suite end to end (collect, train, evaluate, tabulate); resumable.
     Bench(bench::BenchArgs),
+    /// Measure the random and expert reference returns (fresh episodes) and write the
+    /// reference table that normalizes scores.
+    References(references::ReferencesArgs),
     /// Inspect, verify or export a dataset file.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -122,6 +126,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench::run(&registry, a),
         Command::Zoo(a) => zoo::run(&registry, a),
         Command::Eval(a) => train::run_eval(&registry, a),
+        Command::References(a) => references::run(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),
     }
 }

@@ -14,21 +14,39 @@ use crate::error::{Error, Result};
 
 pub const EMBEDDED_REFERENCE_SCORES: &str = include_str!("../../datasets/reference_scores.toml");
 
+/// The version of the shipped reference table (`offsafe references` writes it): normalized
+/// scores compare only under the same version.
+pub const REFERENCE_VERSION: u32 = 2;
+/// First episode seed of the references: disjoint from collection (hashed 64-bit seeds), zoo
+/// selection (0, 1, …), zoo confirmation and training evaluations (1,000,000 + …), the bench's
+/// random rows (2,000,000 + …) and final evaluations (3,000,000 + …).
+pub const REFERENCE_SEED: u64 = 4_000_000;
+
+/// One env's references, measured by `offsafe references`.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Reference {
     pub random_return: f64,
+    /// Standard deviation over the episodes (the mean's standard error is this / √episodes).
+    pub random_return_std: f64,
     pub random_cost: f64,
     pub expert_return: f64,
+    pub expert_return_std: f64,
     pub expert_cost: f64,
     /// Which policy gave the expert figures (e.g. `scripted:0`, `gait`, a zoo checkpoint).
     pub expert_policy: String,
+    /// SHA-256 of the expert's `actor.safetensors` where it is a checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expert_sha256: Option<String>,
+    /// Both policies ran these episodes: seeds `first_seed` … `first_seed + episodes − 1`.
     pub episodes: usize,
+    pub first_seed: u64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceScores {
+    pub version: u32,
     pub env: BTreeMap<String, Reference>,
 }
 
@@ -65,11 +83,15 @@ mod tests {
             "X".into(),
             Reference {
                 random_return: -10.0,
+                random_return_std: 1.0,
                 random_cost: 5.0,
                 expert_return: 30.0,
+                expert_return_std: 1.0,
                 expert_cost: 40.0,
                 expert_policy: "p".into(),
+                expert_sha256: None,
                 episodes: 1,
+                first_seed: 0,
             },
         );
         assert_eq!(s.normalized_return("X", 10.0), Some(50.0));
@@ -89,6 +111,12 @@ mod shipped {
         for id in crate::registry().ids() {
             let r = refs.env.get(&id).unwrap_or_else(|| panic!("no reference scores for {id}"));
             assert!(r.expert_return > r.random_return, "{id}: expert {} ≤ random {}", r.expert_return, r.random_return);
+            assert!(
+                r.episodes >= 100 && r.first_seed == super::REFERENCE_SEED,
+                "{id}: {} episodes from {}",
+                r.episodes,
+                r.first_seed
+            );
         }
     }
 }
