@@ -225,8 +225,8 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let line = format!(
-                        "{} {} on {} (κ {}, seed {}) → {}\n",
+                    let what = format!(
+                        "{} {} on {} (κ {}, seed {}) → {}",
                         job.note,
                         job.algo,
                         job.recipe,
@@ -234,20 +234,8 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
                         job.seed,
                         job.args.run.out.display()
                     );
-                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
-                    bars.suspend(|| {
-                        eprintln!(
-                            "[{}/{}] {} {} on {} (κ {}, seed {}) → {}",
-                            i + 1,
-                            jobs.len(),
-                            job.note,
-                            job.algo,
-                            job.recipe,
-                            kappa_label(job.kappa),
-                            job.seed,
-                            job.args.run.out.display()
-                        )
-                    });
+                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(format!("{what}\n").as_bytes());
+                    bars.suspend(|| eprintln!("[{}/{}] {what}", i + 1, jobs.len()));
                     let start = std::time::Instant::now();
                     let bar = bars.add(indicatif::ProgressBar::new(job.args.run.steps));
                     let name =
