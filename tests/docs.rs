@@ -47,15 +47,37 @@ fn every_relative_link_resolves() {
     assert!(broken.is_empty(), "broken links: {broken:?}");
 }
 
+/// Every text file of the project (sources, docs, results, recipes and configs), but this one.
+fn project_texts() -> Vec<PathBuf> {
+    let mut out = vec![PathBuf::from("README.md"), PathBuf::from("Cargo.toml")];
+    let mut stack: Vec<PathBuf> =
+        ["src", "tests", "benches", "examples", "docs", "results", "datasets", "envs", ".ci"].map(PathBuf::from).into();
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| ["md", "rs", "toml", "py"].iter().any(|t| x == *t))
+                && !p.ends_with("tests/docs.rs")
+            {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
 #[test]
-fn the_readme_is_a_short_page_and_no_page_narrates_its_history() {
+fn the_readme_is_a_short_page_and_no_file_narrates_its_history() {
     let readme = std::fs::read_to_string("README.md").unwrap();
     assert!(readme.len() <= 12 * 1024, "README.md is {} bytes", readme.len());
-    for page in pages().into_iter().filter(|p| !p.starts_with("results")) {
-        let text = std::fs::read_to_string(&page).unwrap().to_lowercase();
-        for word in ["session", "shared/specs"] {
-            assert!(!text.contains(word), "{} mentions `{word}`", page.display());
-        }
+    for file in project_texts() {
+        let text = std::fs::read_to_string(&file).unwrap().to_lowercase();
+        assert!(!text.contains("session"), "{} mentions work sessions", file.display());
+    }
+    for page in pages() {
+        let text = std::fs::read_to_string(&page).unwrap();
+        assert!(!text.contains("shared/specs"), "{} points outside the repository", page.display());
     }
 }
 

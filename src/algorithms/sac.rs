@@ -111,7 +111,7 @@ pub struct SacConfig {
     /// uniformly in a random hazard, at rest) instead of at the layout's start. A constrained
     /// policy that rarely enters a hazard leaves few in-hazard states in the replay buffer, and
     /// there its deterministic action can settle into a step-by-step forward/back chatter that
-    /// stays put for hundreds of steps (results/sac-pointgoal1.md, "Eleventh session"); these
+    /// stays put for hundreds of steps (results/sac-pointgoal1.md); these
     /// starts put such states in the buffer with exploratory actions (on PointGoal1 that did not
     /// make the stall rarer; `action_repeat` did). Evaluation episodes start normally. 0: off.
     pub hazard_start_prob: f64,
@@ -121,13 +121,13 @@ pub struct SacConfig {
     /// `rollout`, `eval` and `collect` hold its actions the same way. A coarser decision interval
     /// widens the action gap: at PointGoal1's 20 ms step one action moves the robot under a
     /// millimetre, and inside a hazard the cost critic is flat in the action
-    /// (results/sac-pointgoal1.md, "Eleventh session").
+    /// (results/sac-pointgoal1.md).
     pub action_repeat: usize,
     /// The env action is this times the actor's tanh output (1: the actor's range is the env's).
     /// Safety-Gym's Car clips its wheel torques at ±0.02 of its ±1 action range, so 98 % of the
     /// box is full torque and the critic is flat in the action there; at 0.02 the actor's whole
     /// range maps onto the torques the car can use (on CarButton1 that did not shorten its stalls
-    /// against wrong buttons: results/sac-cargoal1-pointbutton1.md, "Seventeenth session"). The
+    /// against wrong buttons: results/sac-cargoal1-pointbutton1.md). The
     /// replay buffer holds the actor's actions; checkpoints record the scale, so `rollout`,
     /// `eval` and `collect` apply it.
     pub action_scale: f64,
