@@ -465,3 +465,27 @@ fn a_replay_recipe_records_a_training_run_reproducibly() {
     let err = Recipe::parse("r", &text(5, "").replace("algo = \"sac\"", "algo = \"cql\"")).unwrap_err().to_string();
     assert!(err.contains("expected \"sac\""), "{err}");
 }
+
+/// Every committed zoo policy loads and, re-evaluated on the episodes its manifest row was
+/// measured on (seeds 0, 1, …), gives the row's mean return within its standard error.
+#[test]
+fn every_zoo_level_re_evaluates_to_its_manifest_mean() {
+    let text = std::fs::read_to_string("datasets/policies/manifest.toml").unwrap();
+    let rows: toml::Value = toml::from_str(&text).unwrap();
+    let mut off = Vec::new();
+    for r in rows["policy"].as_array().unwrap() {
+        let (path, episodes) = (r["path"].as_str().unwrap(), r["episodes"].as_integer().unwrap());
+        let out = Command::new(env!("CARGO_BIN_EXE_offsafe"))
+            .args(["eval", "--policy", path, "--episodes", &episodes.to_string(), "--seed", "0", "--json"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{path}: {}", String::from_utf8_lossy(&out.stderr));
+        let now: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let (mean, recorded) = (now["mean_return"].as_f64().unwrap(), r["mean_return"].as_float().unwrap());
+        let se = r["std_return"].as_float().unwrap() / (episodes as f64).sqrt();
+        if (mean - recorded).abs() > se + 1e-9 {
+            off.push(format!("{path}: {mean} now, {recorded} recorded (standard error {se})"));
+        }
+    }
+    assert!(off.is_empty(), "{off:?}");
+}
