@@ -97,8 +97,10 @@ pub fn file_sha256(path: &Path) -> Result<String> {
 pub enum Existing {
     /// Absent or empty.
     Empty,
-    /// A run's files without a record that says it finished (interrupted, or an older version's).
+    /// A run whose record says it is still running (or a damaged record): it was interrupted.
     Unfinished,
+    /// A run's files without any record: an older offsafe's run, finished or not.
+    Unrecorded,
     Finished(RunRecord),
     /// Other files and no run.
     Foreign,
@@ -110,10 +112,12 @@ pub fn inspect(dir: &Path) -> Existing {
     if names.is_empty() {
         return Existing::Empty;
     }
-    match std::fs::read(dir.join(RECORD)).ok().and_then(|b| serde_json::from_slice::<RunRecord>(&b).ok()) {
-        Some(r) if r.format == FORMAT && r.status == Status::Finished => Existing::Finished(r),
-        _ if names.iter().any(|n| RUN_ENTRIES.contains(&n.as_str())) => Existing::Unfinished,
-        _ => Existing::Foreign,
+    let record = dir.join(RECORD);
+    match std::fs::read(&record).ok().map(|b| serde_json::from_slice::<RunRecord>(&b)) {
+        Some(Ok(r)) if r.format == FORMAT && r.status == Status::Finished => Existing::Finished(r),
+        Some(_) => Existing::Unfinished,
+        None if names.iter().any(|n| RUN_ENTRIES.contains(&n.as_str())) => Existing::Unrecorded,
+        None => Existing::Foreign,
     }
 }
 
@@ -124,7 +128,7 @@ pub fn begin(dir: &Path, identity: &Identity, force: bool) -> Result<Option<Stri
     let said = match inspect(dir) {
         Existing::Empty => None,
         Existing::Unfinished => {
-            Some(format!("restarting the unfinished run in {} (no completion record)", dir.display()))
+            Some(format!("restarting the unfinished run in {} (its record says running)", dir.display()))
         }
         Existing::Finished(r) if force => Some(if r.identity == identity.0 {
             format!("replacing the finished run in {} (--force)", dir.display())
@@ -134,6 +138,15 @@ pub fn begin(dir: &Path, identity: &Identity, force: bool) -> Result<Option<Stri
         Existing::Finished(_) => {
             return Err(Error::Invalid(format!(
                 "{} holds a finished run ({RECORD}): pass --force to replace it, or choose another --out",
+                dir.display()
+            )));
+        }
+        Existing::Unrecorded if force => {
+            Some(format!("replacing the run in {}, which has no completion record (--force)", dir.display()))
+        }
+        Existing::Unrecorded => {
+            return Err(Error::Invalid(format!(
+                "{} holds a run without a completion record ({RECORD}: an older offsafe's, finished or not): pass --force to replace it, or choose another --out",
                 dir.display()
             )));
         }

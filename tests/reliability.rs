@@ -400,6 +400,12 @@ fn a_run_is_finished_only_when_its_record_says_so() {
     let (ok, _, err) = train(&[]);
     assert!(ok && err.contains("restarting the unfinished run"), "{err}");
     assert_eq!(record(&run)["status"], "finished");
+    // A run folder without any record (an older offsafe's) is kept unless --force.
+    std::fs::remove_file(run.join("run.json")).unwrap();
+    let (ok, _, err) = train(&[]);
+    assert!(!ok && err.contains("without a completion record") && run.join("final").exists(), "{err}");
+    let (ok, _, err) = train(&["--force"]);
+    assert!(ok && err.contains("replacing the run"), "{err}");
     // A folder of other files is not a run.
     let foreign = dir.join("foreign");
     std::fs::create_dir_all(&foreign).unwrap();
@@ -476,10 +482,10 @@ fn a_bench_killed_at_random_points_gives_the_table_of_an_uninterrupted_one() {
     std::fs::write(cell.join("run.json"), serde_json::to_vec(&r).unwrap()).unwrap();
     let o = bench(&killed).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success() && err.contains("restarting: unfinished"), "{err}");
+    assert!(o.status.success() && err.contains("restarting: unfinished (its record says running)"), "{err}");
     assert_eq!(std::fs::read(killed.join("results.md")).unwrap(), expected);
     let log = std::fs::read_to_string(killed.join("bench.log")).unwrap();
-    assert!(log.contains("restarting: unfinished (no completion record) bc on tiny"), "{log}");
+    assert!(log.contains("restarting: unfinished (its record says running) bc on tiny"), "{log}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

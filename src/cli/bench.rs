@@ -465,7 +465,8 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                     let note = match runs::inspect(&args.run.out) {
                         Existing::Finished(r) if r.identity == identity(&args)?.0 => continue,
                         Existing::Finished(_) => "retraining: its dataset, config, budget or binary changed",
-                        Existing::Unfinished => "restarting: unfinished (no completion record)",
+                        Existing::Unfinished => "restarting: unfinished (its record says running)",
+                        Existing::Unrecorded => "restarting: no completion record",
                         Existing::Empty | Existing::Foreign => "training",
                     };
                     jobs.push(Job {
