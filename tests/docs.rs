@@ -125,3 +125,17 @@ fn the_layers_use_only_the_layers_below() {
     }
     assert!(offences.is_empty(), "{offences:?}");
 }
+
+/// docs/zoo.md's table of levels is the one the manifest gives.
+#[test]
+fn the_zoo_table_is_generated_from_the_manifest() {
+    let manifest = std::fs::read_to_string("datasets/policies/manifest.toml").unwrap();
+    let page = std::fs::read_to_string("docs/zoo.md").unwrap();
+    let start = page.find("<!-- zoo-table -->\n").expect("the table's start marker") + "<!-- zoo-table -->\n".len();
+    let end = page.find("<!-- /zoo-table -->").expect("the table's end marker");
+    assert_eq!(
+        &page[start..end],
+        offsafe::cli::zoo_table(&manifest).unwrap(),
+        "regenerate it: cargo run --release --example zoo_table"
+    );
+}

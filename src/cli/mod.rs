@@ -13,6 +13,7 @@ mod zoo;
 use std::path::PathBuf;
 
 pub use bench::check_suite;
+pub use zoo::zoo_table;
 
 use clap::{Parser, Subcommand};
 

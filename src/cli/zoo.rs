@@ -113,6 +113,35 @@ pub struct Manifest {
     pub policy: Vec<ZooEntry>,
 }
 
+/// The zoo as a markdown table, one row per level in the manifest's order (docs/zoo.md holds
+/// it; `cargo run --release --example zoo_table` prints it): the selection episodes' mean
+/// return ± std and mean cost, and for safe levels κ and the confirmation episodes' means.
+pub fn zoo_table(manifest_text: &str) -> Result<String> {
+    let m: Manifest = toml::from_str(manifest_text).map_err(|e| Error::definition("manifest", e.to_string()))?;
+    let mut out = String::from(
+        "| env | level | algorithm | env steps | selection episodes | return | cost | κ | fresh episodes | fresh return | fresh cost |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let opt = |v: Option<f64>, digits: usize| v.map_or("—".to_string(), |v| format!("{v:.digits$}"));
+    for p in &m.policy {
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.2} ± {:.2} | {:.1} | {} | {} | {} | {} |\n",
+            p.env,
+            p.level,
+            p.algo,
+            p.steps,
+            p.episodes,
+            p.mean_return,
+            p.std_return,
+            p.mean_cost,
+            opt(p.cost_limit, 0),
+            p.confirm_episodes.map_or("—".into(), |n| n.to_string()),
+            opt(p.confirm_mean_return, 2),
+            opt(p.confirm_mean_cost, 1),
+        ));
+    }
+    Ok(out)
+}
+
 /// Copies the policy (and the recovery policy it hands over to, if any) from a run's checkpoint.
 fn copy_checkpoint(from: &Path, to: &Path) -> Result<()> {
     let (h, _) = checkpoint::load(from)?;
