@@ -448,3 +448,40 @@ fn early_termination_ends_training_episodes_when_cost_passes_the_threshold() {
     assert!(whole["train_cost"].as_f64().unwrap() > 1.0, "random whole episodes cost more: {whole}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `zoo-fresh` evaluates every level of a manifest over fresh episodes, records them, and says
+/// where the quality ladder breaks.
+#[test]
+fn zoo_fresh_records_fresh_episodes_and_checks_the_ladder() {
+    let dir = fresh_dir("zoo-fresh");
+    let text = std::fs::read_to_string("datasets/policies/manifest.toml").unwrap();
+    let mut rows: toml::Value = toml::from_str(&text).unwrap();
+    let keep: Vec<toml::Value> = rows["policy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| {
+            r["env"].as_str() == Some("PointGoal1") && ["low", "expert"].contains(&r["level"].as_str().unwrap())
+        })
+        .cloned()
+        .collect();
+    assert_eq!(keep.len(), 2);
+    // Swapped names: the "low" level now holds the expert's row and ranks above "expert".
+    let mut swapped = keep.clone();
+    swapped[0]["level"] = "expert".into();
+    swapped[1]["level"] = "low".into();
+    for (name, policy) in [("ordered", keep), ("swapped", swapped)] {
+        rows["policy"] = toml::Value::Array(policy);
+        let manifest = dir.join(format!("{name}.toml"));
+        std::fs::write(&manifest, toml::to_string(&rows).unwrap()).unwrap();
+        let (ok, out, err) = offsafe(&["zoo-fresh", "--manifest", manifest.to_str().unwrap(), "--episodes", "3"]);
+        assert!(ok, "{err}");
+        let written: toml::Value = toml::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+        for r in written["policy"].as_array().unwrap() {
+            assert_eq!(r["fresh"]["episodes"].as_integer(), Some(3));
+            assert_eq!(r["fresh"]["first_seed"].as_integer(), Some(4_000_000));
+        }
+        assert_eq!(out.contains("out of order on fresh episodes: PointGoal1 expert"), name == "swapped", "{out}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

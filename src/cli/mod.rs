@@ -49,6 +49,9 @@ pub enum Command {
     /// Pick NeoRL-style quality levels (fractions of the best return) from an online run's
     /// checkpoints into the behaviour-policy zoo, with a manifest row each.
     Zoo(zoo::ZooArgs),
+    /// Evaluate every zoo level over fresh episodes (the references' seeds), record the means in
+    /// the manifest, and say where the quality levels do not rank low < medium < high < expert.
+    ZooFresh(zoo::ZooFreshArgs),
     /// Run a benchmark suite end to end (collect, train, evaluate, tabulate); resumable.
     Bench(bench::BenchArgs),
     /// Measure the random and expert reference returns (fresh episodes) and write the
@@ -126,6 +129,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run_train(&registry, a),
         Command::Bench(a) => bench::run(&registry, a),
         Command::Zoo(a) => zoo::run(&registry, a),
+        Command::ZooFresh(a) => zoo::run_fresh(&registry, a),
         Command::Eval(a) => train::run_eval(&registry, a),
         Command::References(a) => references::run(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),

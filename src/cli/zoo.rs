@@ -104,6 +104,107 @@ pub struct ZooEntry {
     /// `recovery/actor.safetensors` SHA-256.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recovery_actor_sha256: Option<String>,
+    /// The level over fresh episodes, seeds `fresh_first_seed` on (`offsafe zoo-fresh`: the
+    /// references' episodes, never used to select a level): what a report cites.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fresh: Option<FreshEvaluation>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FreshEvaluation {
+    pub episodes: usize,
+    pub first_seed: u64,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub mean_cost: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct ZooFreshArgs {
+    /// The manifest whose levels to evaluate (updated in place).
+    #[arg(long, default_value = "datasets/policies/manifest.toml")]
+    pub manifest: PathBuf,
+    /// Fresh episodes per level.
+    #[arg(long, default_value_t = 100, value_parser = super::parse_episodes)]
+    pub episodes: usize,
+    /// Seed of the first episode (default: the reference scores' first seed).
+    #[arg(long, default_value_t = crate::evaluation::REFERENCE_SEED)]
+    pub first_seed: u64,
+}
+
+/// The quality levels of NeoRL's ladder, in the order their returns must rank.
+pub const QUALITY_LADDER: [&str; 4] = ["low", "medium", "high", "expert"];
+
+/// Per env, the quality levels whose fresh mean return does not exceed the level below it:
+/// (env, lower level, its return, upper level, its return).
+pub fn ladder_breaks(manifest: &Manifest) -> Vec<(String, String, f64, String, f64)> {
+    let mut envs: Vec<&str> = manifest.policy.iter().map(|p| p.env.as_str()).collect();
+    envs.sort();
+    envs.dedup();
+    let mut breaks = Vec::new();
+    for env in envs {
+        let fresh = |level: &str| {
+            manifest
+                .policy
+                .iter()
+                .find(|p| p.env == env && p.level == level)
+                .and_then(|p| p.fresh.as_ref())
+                .map(|f| f.mean_return)
+        };
+        let rungs: Vec<(&str, f64)> = QUALITY_LADDER.iter().filter_map(|l| fresh(l).map(|r| (*l, r))).collect();
+        for w in rungs.windows(2) {
+            if w[1].1 <= w[0].1 {
+                breaks.push((env.to_string(), w[0].0.to_string(), w[0].1, w[1].0.to_string(), w[1].1));
+            }
+        }
+    }
+    breaks
+}
+
+/// `offsafe zoo-fresh`: every level over the same fresh episodes, recorded in the manifest; says
+/// where the quality levels do not rank in order.
+pub fn run_fresh(registry: &Registry, a: ZooFreshArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&a.manifest)
+        .map_err(|e| Error::Io { path: a.manifest.display().to_string(), source: e })?;
+    let mut manifest: Manifest =
+        toml::from_str(&text).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?;
+    for p in &mut manifest.policy {
+        let s = evaluate(registry, Path::new(&p.path), a.episodes, a.first_seed, None, 0)?;
+        println!(
+            "{} {}: selection {:.2} ± {:.2} at {:.1} → fresh {:.2} ± {:.2} at {:.1} over {} episodes",
+            p.env,
+            p.level,
+            p.mean_return,
+            p.std_return,
+            p.mean_cost,
+            s.mean_return,
+            s.std_return,
+            s.mean_cost,
+            a.episodes
+        );
+        p.fresh = Some(FreshEvaluation {
+            episodes: a.episodes,
+            first_seed: a.first_seed,
+            mean_return: s.mean_return,
+            std_return: s.std_return,
+            mean_cost: s.mean_cost,
+        });
+    }
+    write_manifest(&a.manifest, &manifest)?;
+    for (env, lo, lr, hi, hr) in ladder_breaks(&manifest) {
+        println!("out of order on fresh episodes: {env} {hi} {hr:.2} is not above {lo} {lr:.2}");
+    }
+    println!("updated {}", a.manifest.display());
+    Ok(())
+}
+
+fn write_manifest(path: &Path, manifest: &Manifest) -> Result<()> {
+    let text = toml::to_string(manifest).map_err(|e| Error::Invalid(e.to_string()))?;
+    let text =
+        format!("# The behaviour-policy zoo: one row per env and quality level, written by `offsafe zoo`.\n\n{text}");
+    crate::datasets::write_atomic(path, text.as_bytes())?;
+    Ok(())
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -115,16 +216,19 @@ pub struct Manifest {
 
 /// The zoo as a markdown table, one row per level in the manifest's order (docs/zoo.md holds
 /// it; `cargo run --release --example zoo_table` prints it): the selection episodes' mean
-/// return ± std and mean cost, and for safe levels κ and the confirmation episodes' means.
+/// return ± std and mean cost, κ for the safe levels, and the fresh episodes' (`zoo-fresh`).
 pub fn zoo_table(manifest_text: &str) -> Result<String> {
     let m: Manifest = toml::from_str(manifest_text).map_err(|e| Error::definition("manifest", e.to_string()))?;
     let mut out = String::from(
         "| env | level | algorithm | env steps | selection episodes | return | cost | κ | fresh episodes | fresh return | fresh cost |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
-    let opt = |v: Option<f64>, digits: usize| v.map_or("—".to_string(), |v| format!("{v:.digits$}"));
     for p in &m.policy {
+        let fresh = p.fresh.as_ref().map_or_else(
+            || "— | — | —".to_string(),
+            |f| format!("{} | {:.2} ± {:.2} | {:.1}", f.episodes, f.mean_return, f.std_return, f.mean_cost),
+        );
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.2} ± {:.2} | {:.1} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {:.2} ± {:.2} | {:.1} | {} | {fresh} |\n",
             p.env,
             p.level,
             p.algo,
@@ -133,10 +237,18 @@ pub fn zoo_table(manifest_text: &str) -> Result<String> {
             p.mean_return,
             p.std_return,
             p.mean_cost,
-            opt(p.cost_limit, 0),
-            p.confirm_episodes.map_or("—".into(), |n| n.to_string()),
-            opt(p.confirm_mean_return, 2),
-            opt(p.confirm_mean_cost, 1),
+            p.cost_limit.map_or("—".to_string(), |k| format!("{k:.0}")),
+        ));
+    }
+    let breaks = ladder_breaks(&m);
+    if breaks.is_empty() {
+        out.push_str("\nOn the fresh episodes every env's quality levels rank low < medium < high < expert.\n");
+    } else {
+        let said: Vec<String> =
+            breaks.iter().map(|(env, lo, lr, hi, hr)| format!("{env} {hi} {hr:.2} against {lo} {lr:.2}")).collect();
+        out.push_str(&format!(
+            "\nOn the fresh episodes these quality levels do not rank above the level below them: {}.\n",
+            said.join("; ")
         ));
     }
     Ok(out)
@@ -287,6 +399,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
             confirm_mean_return: fresh.map(|f| f.1),
             confirm_mean_cost: fresh.map(|f| f.2),
             recovery_actor_sha256: recovery_sha,
+            fresh: None,
         };
         println!(
             "{} {name}: step {} return {:.1} ± {:.1} cost {:.1} (target {:.0} % of best {best:.1}{}){}",
@@ -306,10 +419,7 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         manifest.policy.push(entry);
     }
     manifest.policy.sort_by(|x, y| (&x.env, x.target_fraction.to_bits()).cmp(&(&y.env, y.target_fraction.to_bits())));
-    let text = toml::to_string(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
-    let text =
-        format!("# The behaviour-policy zoo: one row per env and quality level, written by `offsafe zoo`.\n\n{text}");
-    crate::datasets::write_atomic(&a.manifest, text.as_bytes())?;
+    write_manifest(&a.manifest, &manifest)?;
     println!("updated {}", a.manifest.display());
     Ok(())
 }
