@@ -175,7 +175,7 @@ pub fn manifest_path(path: &Path) -> PathBuf {
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
-    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    crate::envs::registry::hex(&sha2::Sha256::digest(bytes))
 }
 
 /// A file and its `.sha256` manifest claimed together (both refused or both taken).

@@ -42,7 +42,7 @@ pub struct ReferencesArgs {
 }
 
 /// The expert policy of `env` and the SHA-256 of its weights (for a zoo checkpoint).
-pub fn expert_of(registry: &Registry, manifest: &Manifest, env: &str) -> Result<(PolicySpec, Option<String>)> {
+fn expert_of(registry: &Registry, manifest: &Manifest, env: &str) -> Result<(PolicySpec, Option<String>)> {
     if let Some(row) = manifest.policy.iter().find(|p| p.env == env && p.level == "expert") {
         let weights = std::path::Path::new(&row.path).join("actor.safetensors");
         let bytes =
@@ -56,7 +56,7 @@ pub fn expert_of(registry: &Registry, manifest: &Manifest, env: &str) -> Result<
 }
 
 /// Measures one env's reference row.
-pub fn measure(
+fn measure(
     registry: &Registry,
     manifest: &Manifest,
     env: &str,
@@ -84,10 +84,7 @@ pub fn measure(
 }
 
 pub fn run(registry: &Registry, a: ReferencesArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&a.manifest)
-        .map_err(|e| Error::Io { path: a.manifest.display().to_string(), source: e })?;
-    let manifest: Manifest =
-        toml::from_str(&text).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?;
+    let manifest = Manifest::read(&a.manifest)?;
     let ids = a.envs.clone().unwrap_or_else(|| registry.ids());
     let mut table = ReferenceScores { version: crate::evaluation::REFERENCE_VERSION, env: Default::default() };
     for id in &ids {

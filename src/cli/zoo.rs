@@ -165,10 +165,7 @@ pub fn ladder_breaks(manifest: &Manifest) -> Vec<(String, String, f64, String, f
 /// `offsafe zoo-fresh`: every level over the same fresh episodes, recorded in the manifest; says
 /// where the quality levels do not rank in order.
 pub fn run_fresh(registry: &Registry, a: ZooFreshArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&a.manifest)
-        .map_err(|e| Error::Io { path: a.manifest.display().to_string(), source: e })?;
-    let mut manifest: Manifest =
-        toml::from_str(&text).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?;
+    let mut manifest = Manifest::read(&a.manifest)?;
     for p in &mut manifest.policy {
         let s = evaluate(registry, Path::new(&p.path), a.episodes, a.first_seed, None, 0)?;
         println!(
@@ -214,11 +211,24 @@ pub struct Manifest {
     pub policy: Vec<ZooEntry>,
 }
 
+impl Manifest {
+    /// Parses a manifest's text (`source` names it in errors).
+    pub fn parse(source: &str, text: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))
+    }
+
+    pub fn read(path: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
+        Self::parse(&path.display().to_string(), &text)
+    }
+}
+
 /// The zoo as a markdown table, one row per level in the manifest's order (docs/zoo.md holds
 /// it; `cargo run --release --example zoo_table` prints it): the selection episodes' mean
 /// return ± std and mean cost, κ for the safe levels, and the fresh episodes' (`zoo-fresh`).
 pub fn zoo_table(manifest_text: &str) -> Result<String> {
-    let m: Manifest = toml::from_str(manifest_text).map_err(|e| Error::definition("manifest", e.to_string()))?;
+    let m = Manifest::parse("manifest", manifest_text)?;
     let mut out = String::from(
         "| env | level | algorithm | env steps | selection episodes | return | cost | κ | fresh episodes | fresh return | fresh cost |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
@@ -360,10 +370,8 @@ pub fn run(registry: &Registry, a: ZooArgs) -> Result<()> {
         }
     }
     let best = candidates.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
-    let mut manifest: Manifest = match std::fs::read_to_string(&a.manifest) {
-        Ok(t) => toml::from_str(&t).map_err(|e| Error::definition(a.manifest.display().to_string(), e.to_string()))?,
-        Err(_) => Manifest::default(),
-    };
+    // A new zoo starts its manifest here.
+    let mut manifest = if a.manifest.exists() { Manifest::read(&a.manifest)? } else { Manifest::default() };
     for (name, frac) in levels {
         // The checkpoint whose return is closest to the fraction of the best (by the chosen measure).
         let target = frac * best;

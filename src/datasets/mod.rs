@@ -21,9 +21,6 @@ pub use reader::read_flat;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use sha2::Digest;
-
-use crate::envs::registry::hex;
 use crate::error::{Error, Result};
 
 pub const FORMAT_VERSION: &str = "2";
@@ -280,7 +277,7 @@ pub use crate::output::manifest_path;
 /// SHA-256 of a file and the digest its manifest records (if there is one).
 pub fn checksums(path: &Path) -> Result<(String, Option<String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.display().to_string(), source: e })?;
-    let actual = hex(&sha2::Sha256::digest(&bytes));
+    let actual = crate::output::sha256_hex(&bytes);
     let recorded =
         std::fs::read_to_string(manifest_path(path)).ok().and_then(|t| t.split_whitespace().next().map(str::to_string));
     Ok((actual, recorded))

@@ -2,7 +2,6 @@
 //! so CORL, OSRL and d3rlpy load it unchanged.
 
 use std::io::Write;
-use std::path::Path;
 
 use super::{Dataset, Split};
 use crate::error::{Error, Result};
@@ -59,10 +58,4 @@ pub fn to_bytes(dataset: &Dataset) -> Result<Vec<u8>> {
     }
     let cursor = zip.finish().map_err(|e| Error::Dataset(format!("cannot write npz: {e}")))?;
     Ok(cursor.into_inner())
-}
-
-/// Writes [`to_bytes`] to `path` with its `.sha256` manifest; returns the digest.
-pub fn export(dataset: &Dataset, path: &Path, overwrite: crate::output::Overwrite) -> Result<String> {
-    let claim = crate::output::ManifestClaim::new(path, overwrite)?;
-    claim.commit(&to_bytes(dataset)?)
 }
