@@ -25,7 +25,9 @@ fn main() {
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let cfg = SacConfig { cost_limit: Some(0.0), ..SacConfig::default() };
     let mut agent = Sac::new(od, ad, cfg, 0);
-    let norm = agent.load_actor(dir, env_id).unwrap_or_else(|e| panic!("{e}"));
+    // The checkpoint's own stack: the probe reads its critics at each env step as they are.
+    let (header, _) = offsafe::nn::checkpoint::load(dir).unwrap_or_else(|e| panic!("{e}"));
+    let norm = agent.load_actor(dir, env_id, &header.wrappers).unwrap_or_else(|e| panic!("{e}"));
     assert!(agent.load_critics(dir).unwrap_or_else(|e| panic!("{e}")), "{} has no cost critics", dir.display());
 
     let mut obs = env.reset(Some(seed));

@@ -3,7 +3,7 @@
 //! collects (the CLI, benches, tests) comes through here; `datasets` does not import
 //! `algorithms`.
 
-use crate::algorithms::sac::{self, Recorder, SacConfig};
+use crate::algorithms::sac::{self, OnlineConfig, Recorder};
 use crate::datasets::collect::{self, Collection};
 use crate::datasets::recipe::Recipe;
 use crate::envs::Registry;
@@ -17,7 +17,7 @@ use crate::error::Result;
 pub fn collect(registry: &Registry, recipe: &Recipe, threads: usize, progress: bool) -> Result<Collection> {
     let Some(r) = &recipe.replay else { return collect::collect(registry, recipe, threads, progress) };
     let options = EnvOptions { include_x_position: recipe.include_x_position };
-    let cfg: SacConfig = crate::algorithms::read_config(r.config.as_deref().map(std::path::Path::new))?;
+    let cfg = OnlineConfig::read(r.config.as_deref().map(std::path::Path::new))?;
     let make = || registry.make_with(&recipe.env, options);
     let probe = make()?;
     let env_id = probe.spec().id.clone();

@@ -336,7 +336,7 @@ fn zoo_picks_safe_levels_within_a_cost_limit() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `init_policy` starts SAC-Lag from a saved SAC policy: while `actor_start` holds the actor,
+/// `[warm_start] policy` starts SAC-Lag from a saved SAC policy: while `actor_frozen_steps` holds the actor,
 /// the run ends with the saved actor byte for byte; once the actor learns, it moves; a policy
 /// saved for another env is refused by name.
 #[test]
@@ -345,7 +345,7 @@ fn sac_lag_fine_tunes_a_saved_policy() {
     let init = run.join("final");
     let fine_tune = |tag: &str, env: &str, actor_start: u32| {
         let config = format!(
-            "learning_starts = 100\neval_every = 200\neval_episodes = 1\ninit_policy = {:?}\nactor_start = {actor_start}\n",
+            "learning_starts = 100\neval_every = 200\neval_episodes = 1\n[warm_start]\npolicy = {:?}\nactor_frozen_steps = {actor_start}\n",
             init.to_str().unwrap()
         );
         let args = ["--algo", "sac-lag", "--cost-limit", "5", "--env", env, "--steps", "200", "--seed", "3"];
@@ -363,7 +363,7 @@ fn sac_lag_fine_tunes_a_saved_policy() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A SAC checkpoint keeps its critics and temperature; `init_critics` starts a run from them:
+/// A SAC checkpoint keeps its critics and temperature; `[warm_start] critics` starts a run from them:
 /// with the critics' learning rate at 0 and the actor held, the run ends with the saved critics
 /// byte for byte (fresh critics would differ), and the temperature is the saved one.
 #[test]
@@ -376,13 +376,13 @@ fn a_run_goes_on_from_a_checkpoints_critics() {
     assert!(!init.join("cost_critic.safetensors").exists(), "plain SAC has no cost critics");
     let go_on = |tag: &str, algo: &[&str], extra: &str| {
         let config = format!(
-            "learning_starts = 100\neval_every = 200\neval_episodes = 1\ninit_policy = {:?}\nactor_start = 1000\ncritic_lr = 0.0\n{extra}",
+            "learning_starts = 100\neval_every = 200\neval_episodes = 1\ncritic_lr = 0.0\n[warm_start]\npolicy = {:?}\nactor_frozen_steps = 1000\n{extra}",
             init.to_str().unwrap()
         );
         online_in(&dir, tag, &config, &[algo, &["--env", "PointGoal1", "--steps", "200", "--seed", "3"]].concat())
     };
     let read = |run: &std::path::Path, f: &str| std::fs::read(run.join("final").join(f)).unwrap();
-    let (ok, err, kept) = go_on("kept", &["--algo", "sac"], "init_critics = true\n");
+    let (ok, err, kept) = go_on("kept", &["--algo", "sac"], "critics = true\n");
     assert!(ok, "{err}");
     assert_eq!(read(&kept, "critic.safetensors"), std::fs::read(init.join("critic.safetensors")).unwrap());
     let alpha = |bytes: Vec<u8>| serde_json::from_slice::<serde_json::Value>(&bytes).unwrap()["log_alpha"].clone();
@@ -391,24 +391,35 @@ fn a_run_goes_on_from_a_checkpoints_critics() {
     assert!(ok, "{err}");
     assert_ne!(read(&fresh, "critic.safetensors"), read(&kept, "critic.safetensors"));
     // SAC-Lag from a SAC checkpoint: reward critics loaded, cost critics fresh (and saved).
-    let (ok, err, lag) = go_on("lag", &["--algo", "sac-lag", "--cost-limit", "5"], "init_critics = true\n");
+    let (ok, err, lag) = go_on("lag", &["--algo", "sac-lag", "--cost-limit", "5"], "critics = true\n");
     assert!(ok && err.contains("has no cost critics (a SAC checkpoint); they start fresh"), "{err}");
     assert_eq!(read(&lag, "critic.safetensors"), read(&kept, "critic.safetensors"));
     assert!(lag.join("final/cost_critic.safetensors").exists());
     let (ok, err, _) = online_in(
         &dir,
         "orphan",
+        "[warm_start]\ncritics = true\n",
+        &["--algo", "sac", "--env", "PointGoal1", "--steps", "100", "--seed", "0"],
+    );
+    assert!(!ok && err.contains("critics = true needs a policy"), "{err}");
+    // A config in the form before wrappers and warm starts says where each key went.
+    let (ok, err, _) = online_in(
+        &dir,
+        "moved",
         "init_critics = true\n",
         &["--algo", "sac", "--env", "PointGoal1", "--steps", "100", "--seed", "0"],
     );
-    assert!(!ok && err.contains("init_critics = true needs init_policy"), "{err}");
+    assert!(
+        !ok && err.contains("`init_critics` is not a SAC hyperparameter: write it as [warm_start] critics = true"),
+        "{err}"
+    );
     // An actor-only checkpoint (the zoo's, or a run from before critics were saved) is refused by name.
     let bare = dir.join("bare");
     std::fs::create_dir_all(&bare).unwrap();
     for f in ["policy.json", "actor.safetensors", "actor.safetensors.sha256"] {
         std::fs::copy(init.join(f), bare.join(f)).unwrap();
     }
-    let config = format!("init_policy = {:?}\ninit_critics = true\n", bare.to_str().unwrap());
+    let config = format!("[warm_start]\npolicy = {:?}\ncritics = true\n", bare.to_str().unwrap());
     let (ok, err, _) = online_in(
         &dir,
         "bare-run",
@@ -419,7 +430,7 @@ fn a_run_goes_on_from_a_checkpoints_critics() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `terminate_above_cost` (early-terminated MDP) ends a training episode at the step its cost
+/// An early-termination wrapper (early-terminated MDP) ends a training episode at the step its cost
 /// passes the threshold: 4,000 random-action steps on PointButton2 end more episodes than the
 /// four whole ones, none costing more than the threshold plus one step's cost, and the policy is
 /// labelled `sac-et`.
@@ -439,7 +450,7 @@ fn early_termination_ends_training_episodes_when_cost_passes_the_threshold() {
     let (whole, algo) = last_row("whole", "");
     assert_eq!((whole["episodes"].as_u64(), algo.as_str()), (Some(4), "sac"));
     // Random whole episodes here cost a few units each; a threshold under one cuts at the first.
-    let (cut, algo) = last_row("cut", "terminate_above_cost = 0.5\n");
+    let (cut, algo) = last_row("cut", "[[wrappers]]\nwrapper = \"early-termination\"\nabove_cost = 0.5\n");
     assert_eq!(algo, "sac-et");
     assert!(cut["episodes"].as_u64().unwrap() > 4, "{cut}");
     let cost = cut["train_cost"].as_f64().unwrap();

@@ -395,7 +395,7 @@ fn the_zoo_manifest_matches_its_weights_and_drives_neorl_recipes() {
         assert!(r["confirm_mean_cost"].as_float().unwrap() <= limit, "{}", r["path"]);
         let dir = PathBuf::from(r["path"].as_str().unwrap());
         let policy = offsafe::policies::checkpoint::CheckpointPolicy::load(&dir).unwrap();
-        assert_eq!(policy.header.action_repeat, Some(k), "{}", dir.display());
+        assert_eq!(offsafe::envs::wrappers::decision_steps(&policy.header.wrappers), k, "{}", dir.display());
     }
     // Within each env the quality levels rank as their names say (the manifest's 20-episode means).
     let mut envs: Vec<&str> = rows.iter().map(|r| r["env"].as_str().unwrap()).collect();

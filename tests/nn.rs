@@ -4,8 +4,9 @@
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
-use offsafe::algorithms::sac::{self, Lagrange, SacConfig};
+use offsafe::algorithms::sac::{self, Lagrange, OnlineConfig, SacConfig, WarmStart};
 use offsafe::envs::Env;
+use offsafe::envs::wrappers::WrapperSpec;
 use offsafe::nn::{Mlp, Normalizer, QEnsemble, TanhGaussianActor, base_device, tensor2, train_device, values};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -157,10 +158,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         eval_return: None,
         eval_cost: None,
         actor: Default::default(),
-        action_repeat: None,
-        action_scale: None,
-        budget: None,
-        budget_release: None,
+        wrappers: Vec::new(),
         recovery_above_cost: None,
         actor_sha256: None,
     };
@@ -265,25 +263,30 @@ fn sac_improves_on_a_tiny_task() {
     );
 }
 
-/// With `action_repeat` SAC decides every k-th step, still learns the tiny task, and its
-/// checkpoint records the repeat, so a loaded policy holds each action for k steps (and a new
+/// A run through the wrappers `stack` with the tiny task's SAC.
+fn wrapped(stack: Vec<WrapperSpec>) -> OnlineConfig {
+    OnlineConfig { wrappers: stack, ..tiny_task_sac().into() }
+}
+
+/// Through an action-repeat wrapper SAC decides every k-th step, still learns the tiny task, and
+/// its checkpoint records the stack, so a loaded policy holds each action for k steps (and a new
 /// episode starts with a fresh decision).
 #[test]
 fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
     use offsafe::policies::Policy;
     use offsafe::policies::checkpoint::CheckpointPolicy;
     let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let cfg = SacConfig { action_repeat: 2, ..tiny_task_sac() };
     let dir = std::env::temp_dir().join(format!("offsafe-repeat-{}", std::process::id()));
-    let report = sac::train(&make, cfg, 3000, 0, Some(&dir), false, "PointToTarget").unwrap();
+    let run = wrapped(vec![WrapperSpec::ActionRepeat { repeat: 2 }]);
+    let report = sac::train(&make, run, 3000, 0, Some(&dir), false, "PointToTarget").unwrap();
     let first = report.curve.first().unwrap().eval_return;
     let last = report.curve.last().unwrap().eval_return;
     assert!(last > first + 5.0 && last > -6.0, "eval return {first} → {last}");
-    let zero = SacConfig { action_repeat: 0, ..SacConfig::default() };
+    let zero = wrapped(vec![WrapperSpec::ActionRepeat { repeat: 0 }]);
     let err = sac::train(&make, zero, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
     assert!(err.contains("at least 1 env step"), "{err}");
     let json = std::fs::read_to_string(dir.join("final/policy.json")).unwrap();
-    assert!(json.contains("\"action_repeat\": 2"), "{json}");
+    assert!(json.contains("\"wrapper\": \"action-repeat\"") && json.contains("\"repeat\": 2"), "{json}");
     let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();
     let env = offsafe::envs::toy::PointToTarget::new();
     // A newly loaded copy's first action: a fresh decision on that observation.
@@ -304,28 +307,33 @@ fn sac_with_action_repeat_learns_and_its_checkpoint_holds_actions() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// With `action_scale` the env gets the actor's action times the scale: the recorded episodes'
-/// actions (what the env executed) lie within ±scale and move the toy point less than a full-range
-/// actor would; the checkpoint records the scale and a loaded policy applies it; a run starting
-/// from that checkpoint must use the same scale; a scale outside (0, 1] is refused.
+/// Through a scale-action wrapper the env gets the actor's action times the scale: the recorded
+/// episodes' actions (what the env executed) lie within ±scale and fill it; the checkpoint
+/// records the scale and a loaded policy applies it; a run starting from that checkpoint must act
+/// through the same wrappers; a scale outside (0, 1] is refused, in a config and in a header.
 #[test]
 fn sac_with_action_scale_executes_scaled_actions_and_its_checkpoint_applies_them() {
     use offsafe::algorithms::sac::Recorder;
     use offsafe::policies::Policy;
     use offsafe::policies::checkpoint::CheckpointPolicy;
     let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let cfg = SacConfig { action_scale: 0.25, ..tiny_task_sac() };
+    let run = wrapped(vec![WrapperSpec::ScaleAction { scale: 0.25 }]);
     let mut rec = Recorder { max_episodes: 20, until_return: None, episodes: Vec::new() };
-    sac::train_recorded(&make, cfg.clone(), 1000, 0, false, "PointToTarget", &mut rec).unwrap();
+    sac::train_recorded(&make, run.clone(), 1000, 0, false, "PointToTarget", &mut rec).unwrap();
     let actions: Vec<f32> = rec.episodes.iter().flat_map(|e| e.actions.iter().copied()).collect();
     assert_eq!(actions.len(), 20 * 50);
     assert!(actions.iter().all(|a| a.abs() <= 0.25), "an executed action outside ±0.25");
     assert!(actions.iter().any(|a| a.abs() > 0.2), "the actions fill the scaled range");
+    // A wrapper that changes the episodes (a held action) cannot be recorded.
+    let mut rec = Recorder { max_episodes: 1, until_return: None, episodes: Vec::new() };
+    let held = wrapped(vec![WrapperSpec::ActionRepeat { repeat: 2 }]);
+    let err = sac::train_recorded(&make, held, 10, 0, false, "PointToTarget", &mut rec).err().unwrap().to_string();
+    assert!(err.contains("action-repeat wrapper cannot be used while recording"), "{err}");
 
     let dir = std::env::temp_dir().join(format!("offsafe-scale-{}", std::process::id()));
-    sac::train(&make, cfg.clone(), 600, 0, Some(&dir), false, "PointToTarget").unwrap();
+    sac::train(&make, run.clone(), 600, 0, Some(&dir), false, "PointToTarget").unwrap();
     let json = std::fs::read_to_string(dir.join("final/policy.json")).unwrap();
-    assert!(json.contains("\"action_scale\": 0.25"), "{json}");
+    assert!(json.contains("\"wrapper\": \"scale-action\"") && json.contains("\"scale\": 0.25"), "{json}");
     let (header, actor) = offsafe::nn::checkpoint::load(&dir.join("final")).unwrap();
     let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();
     policy.reset(0);
@@ -344,55 +352,68 @@ fn sac_with_action_scale_executes_scaled_actions_and_its_checkpoint_applies_them
     for f in ["actor.safetensors", "actor.safetensors.sha256"] {
         std::fs::copy(dir.join("final").join(f), edited.join(f)).unwrap();
     }
-    std::fs::write(edited.join("policy.json"), json.replace("\"action_scale\": 0.25", "\"action_scale\": -2.0"))
-        .unwrap();
+    std::fs::write(edited.join("policy.json"), json.replace("\"scale\": 0.25", "\"scale\": -2.0")).unwrap();
     let err = CheckpointPolicy::load(&edited).err().expect("refused").to_string();
-    assert!(err.contains("action_scale -2 is not a factor in (0, 1]"), "{err}");
+    assert!(err.contains("scale = -2: give a factor in (0, 1]"), "{err}");
 
     let init = dir.join("final").display().to_string();
-    let unscaled = SacConfig { init_policy: Some(init.clone()), ..tiny_task_sac() };
-    let err = sac::train(&make, unscaled, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
-    assert!(err.contains("action_scale = 0.25") && err.contains("this run has 1"), "{err}");
-    let matching = SacConfig { init_policy: Some(init), ..cfg };
-    sac::train(&make, matching, 10, 0, None, false, "PointToTarget").expect("the same scale goes on");
+    let from = |run: OnlineConfig| OnlineConfig {
+        warm_start: WarmStart { policy: Some(init.clone()), ..WarmStart::default() },
+        ..run
+    };
+    let err = sac::train(&make, from(tiny_task_sac().into()), 10, 0, None, false, "PointToTarget")
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("acts through the wrappers [scale-action 0.25]; this run through none"), "{err}");
+    sac::train(&make, from(run), 10, 0, None, false, "PointToTarget").expect("the same scale goes on");
     for bad in [0.0, -0.5, 1.5, f64::NAN] {
-        let c = SacConfig { action_scale: bad, ..tiny_task_sac() };
+        let c = wrapped(vec![WrapperSpec::ScaleAction { scale: bad }]);
         let err = sac::train(&make, c, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
         assert!(err.contains("give a factor in (0, 1]"), "{bad}: {err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// With `budget` (Sauté RL) the agent observes what is left of its episode cost budget and
+/// Through a Sauté wrapper the agent observes what is left of its episode cost budget and
 /// learns, past it, from the kept reward minus the penalty times each step's cost; a released
 /// budget grows over the episode; the env counts the episode's cost; the checkpoint records the
-/// budget and a loaded policy feeds its actor the env's cost so far and its own step count; a run
-/// from it must use the same budget; bad budgets and penalties are refused.
+/// stack and a loaded policy feeds its actor the env's cost and step count so far; a run from it
+/// must use the same budget; bad budgets and penalties are refused.
 #[test]
 fn sac_with_a_budget_sees_what_is_left_and_its_checkpoint_reads_the_env_cost() {
-    use offsafe::nn::checkpoint::budget_left;
+    use offsafe::envs::wrappers::{BudgetRelease, budget_left, observe_through};
     use offsafe::policies::Policy;
     use offsafe::policies::checkpoint::CheckpointPolicy;
-    let cfg = SacConfig { budget: Some(4.0), over_budget_cost_penalty: 2.0, ..tiny_task_sac() };
-    assert_eq!(cfg.agent_observation(&[0.5, -1.0], 7, 0.0), vec![0.5, -1.0, 1.0]);
-    assert_eq!(cfg.agent_observation(&[0.5, -1.0], 7, 1.0), vec![0.5, -1.0, 0.75]);
-    assert_eq!(cfg.agent_observation(&[0.5, -1.0], 7, 30.0), vec![0.5, -1.0, -1.0], "clipped at −1");
-    assert_eq!(cfg.agent_reward(0.7, 1.0, 7, 4.0), 0.7, "the step that spends the budget exactly keeps its reward");
-    assert_eq!(cfg.agent_reward(0.7, 1.0, 7, 5.0), -2.0, "past the budget: −penalty × cost");
-    assert_eq!(cfg.agent_reward(0.7, 0.0, 7, 5.0), 0.0);
-    let kept = SacConfig { over_budget_reward_weight: 0.5, over_budget_keeps_losses: true, ..cfg.clone() };
-    assert_eq!(kept.agent_reward(0.7, 1.0, 7, 5.0), 0.35 - 2.0, "half the reward kept");
-    assert_eq!(kept.agent_reward(-0.4, 1.0, 7, 5.0), -0.4 - 2.0, "a loss counts in full");
-    assert_eq!(SacConfig::default().agent_observation(&[0.5], 7, 9.0), vec![0.5], "no budget, no input");
-    assert_eq!(SacConfig::default().agent_reward(0.7, 1.0, 7, 9.0), 0.7);
+    let saute = |release, reward_weight, keeps_losses| WrapperSpec::Saute {
+        budget: 4.0,
+        release,
+        cost_penalty: 2.0,
+        reward_weight,
+        keeps_losses,
+    };
+    let plain = saute(None, 0.0, false);
+    let stack = [plain.clone()];
+    assert_eq!(observe_through(&stack, &[0.5, -1.0], 7, 0.0), vec![0.5, -1.0, 1.0]);
+    assert_eq!(observe_through(&stack, &[0.5, -1.0], 7, 1.0), vec![0.5, -1.0, 0.75]);
+    assert_eq!(observe_through(&stack, &[0.5, -1.0], 7, 30.0), vec![0.5, -1.0, -1.0], "clipped at −1");
+    assert_eq!(plain.reward(0.7, 1.0, 7, 4.0), 0.7, "the step that spends the budget exactly keeps its reward");
+    assert_eq!(plain.reward(0.7, 1.0, 7, 5.0), -2.0, "past the budget: −penalty × cost");
+    assert_eq!(plain.reward(0.7, 0.0, 7, 5.0), 0.0);
+    let kept = saute(None, 0.5, true);
+    assert_eq!(kept.reward(0.7, 1.0, 7, 5.0), 0.35 - 2.0, "half the reward kept");
+    assert_eq!(kept.reward(-0.4, 1.0, 7, 5.0), -0.4 - 2.0, "a loss counts in full");
+    assert_eq!(observe_through(&[], &[0.5], 7, 9.0), vec![0.5], "no budget, no input");
+    assert_eq!(WrapperSpec::ActionRepeat { repeat: 2 }.reward(0.7, 1.0, 7, 9.0), 0.7);
     // Released over 100 steps from 1: after 50 steps 1 + 3 × 0.5 = 2.5 is allowed.
-    let released = SacConfig { budget_start: Some(1.0), budget_release_steps: 100, ..cfg.clone() };
-    assert_eq!(released.agent_observation(&[0.5], 0, 0.0), vec![0.5, 0.25]);
-    assert_eq!(released.agent_observation(&[0.5], 50, 2.0), vec![0.5, 0.125]);
-    assert_eq!(released.agent_observation(&[0.5], 500, 2.0), vec![0.5, 0.5], "all of it after the release");
-    assert_eq!(released.agent_reward(0.7, 1.0, 50, 2.5), 0.7);
-    assert_eq!(released.agent_reward(0.7, 1.0, 50, 3.0), -2.0, "past what is released so far");
-    assert_eq!(released.agent_reward(0.7, 1.0, 90, 3.0), 0.7, "within it again once more is released");
+    let released = saute(Some(BudgetRelease { start: 1.0, steps: 100 }), 0.0, false);
+    let r = [released.clone()];
+    assert_eq!(observe_through(&r, &[0.5], 0, 0.0), vec![0.5, 0.25]);
+    assert_eq!(observe_through(&r, &[0.5], 50, 2.0), vec![0.5, 0.125]);
+    assert_eq!(observe_through(&r, &[0.5], 500, 2.0), vec![0.5, 0.5], "all of it after the release");
+    assert_eq!(released.reward(0.7, 1.0, 50, 2.5), 0.7);
+    assert_eq!(released.reward(0.7, 1.0, 50, 3.0), -2.0, "past what is released so far");
+    assert_eq!(released.reward(0.7, 1.0, 90, 3.0), 0.7, "within it again once more is released");
 
     // The toy's region x > 0.8 costs 1 a step: driving right, the env's count is the costs' sum.
     let mut env = offsafe::envs::toy::PointToTarget::new();
@@ -408,11 +429,12 @@ fn sac_with_a_budget_sees_what_is_left_and_its_checkpoint_reads_the_env_cost() {
 
     let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
     let dir = std::env::temp_dir().join(format!("offsafe-budget-{}", std::process::id()));
-    let cfg = SacConfig { budget_start: Some(2.0), budget_release_steps: 50, ..cfg };
-    sac::train(&make, cfg.clone(), 600, 0, Some(&dir), false, "PointToTarget").unwrap();
+    let release = Some(BudgetRelease { start: 2.0, steps: 50 });
+    let run = wrapped(vec![saute(release, 0.0, false)]);
+    sac::train(&make, run.clone(), 600, 0, Some(&dir), false, "PointToTarget").unwrap();
     let (header, actor) = offsafe::nn::checkpoint::load(&dir.join("final")).unwrap();
-    assert_eq!((header.budget, header.observation_dim, header.algo.as_str()), (Some(4.0), 3, "sac-saute"));
-    assert_eq!(header.budget_release, Some((2.0, 50)));
+    assert_eq!((header.observation_dim, header.algo.as_str()), (3, "sac-saute"));
+    assert_eq!(header.wrappers, run.wrappers, "the checkpoint records the stack");
     let mut policy = CheckpointPolicy::load(&dir.join("final")).unwrap();
     policy.check(&env, &dir).expect("a budgeted policy drives the env it was trained on");
     let base = base_device();
@@ -425,7 +447,7 @@ fn sac_with_a_budget_sees_what_is_left_and_its_checkpoint_reads_the_env_cost() {
     let mut obs = env.reset(Some(3));
     let mut differs = false;
     for t in 0..12 {
-        let z = budget_left(4.0, Some((2.0, 50)), t, env.episode_cost());
+        let z = budget_left(4.0, release, t, env.episode_cost());
         assert_eq!(policy.act(&env, &obs), mean(&[obs[0], obs[1], z]), "step {t}: the actor gets the budget left");
         differs |= mean(&[obs[0], obs[1], 1.0]) != mean(&[obs[0], obs[1], z]);
         obs = env.step(&[1.0]).unwrap().observation;
@@ -434,32 +456,49 @@ fn sac_with_a_budget_sees_what_is_left_and_its_checkpoint_reads_the_env_cost() {
     assert!(differs, "the budget input changes the action once some of it is spent");
 
     let init = dir.join("final").display().to_string();
-    let unbudgeted = SacConfig { init_policy: Some(init.clone()), ..tiny_task_sac() };
-    let err = sac::train(&make, unbudgeted, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
-    assert!(err.contains("budget = Some(4.0)") && err.contains("set `budget` to match"), "{err}");
-    let matching = SacConfig { init_policy: Some(init), ..cfg.clone() };
-    sac::train(&make, matching, 10, 0, None, false, "PointToTarget").expect("the same budget goes on");
-    let bad_configs = [
-        (SacConfig { budget: Some(0.0), ..tiny_task_sac() }, "give the episode cost budget"),
-        (SacConfig { budget: Some(-1.0), ..tiny_task_sac() }, "give the episode cost budget"),
-        (SacConfig { budget: Some(f64::NAN), ..tiny_task_sac() }, "give the episode cost budget"),
-        (SacConfig { budget: Some(f64::INFINITY), ..tiny_task_sac() }, "give the episode cost budget"),
-        (SacConfig { over_budget_cost_penalty: -1.0, ..cfg.clone() }, "over_budget_cost_penalty = -1"),
-        (SacConfig { over_budget_reward_weight: f64::NAN, ..cfg.clone() }, "over_budget_reward_weight = NaN"),
-        (SacConfig { budget_release_steps: 0, ..cfg.clone() }, "a release needs `budget`"),
-        (SacConfig { budget: None, ..cfg.clone() }, "a release needs `budget`"),
+    let from = |run: OnlineConfig| OnlineConfig {
+        warm_start: WarmStart { policy: Some(init.clone()), ..WarmStart::default() },
+        ..run
+    };
+    let err = sac::train(&make, from(tiny_task_sac().into()), 10, 0, None, false, "PointToTarget")
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("saute budget 4 released from 2 over 50 steps]; this run through none"), "{err}");
+    sac::train(&make, from(run.clone()), 10, 0, None, false, "PointToTarget").expect("the same budget goes on");
+    let bad = [
+        (saute(None, f64::NAN, false), "reward_weight = NaN"),
+        (saute(Some(BudgetRelease { start: 1.0, steps: 0 }), 0.0, false), "a release needs a start ≥ 0"),
+        (
+            WrapperSpec::Saute {
+                budget: 4.0,
+                release: None,
+                cost_penalty: -1.0,
+                reward_weight: 0.0,
+                keeps_losses: false,
+            },
+            "cost_penalty = -1",
+        ),
     ];
-    for (c, msg) in bad_configs {
-        let err = sac::train(&make, c, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+    for (spec, msg) in bad {
+        let err =
+            sac::train(&make, wrapped(vec![spec]), 10, 0, None, false, "PointToTarget").err().unwrap().to_string();
         assert!(err.contains(msg), "{msg}: {err}");
+    }
+    for b in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let spec =
+            WrapperSpec::Saute { budget: b, release: None, cost_penalty: 0.0, reward_weight: 0.0, keeps_losses: false };
+        let err =
+            sac::train(&make, wrapped(vec![spec]), 10, 0, None, false, "PointToTarget").err().unwrap().to_string();
+        assert!(err.contains("give the episode cost budget"), "{b}: {err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A recovery run (`recovery_of`) trains an agent that takes over once its task policy's
-/// episode cost passes `budget`; its checkpoints are the pair — the task policy with the agent
-/// in `recovery/` — and a loaded pair acts as the task policy until that cost and as the
-/// recovery policy for the rest of the episode.
+/// A recovery run (a start-after-spent wrapper) trains an agent that takes over once its task
+/// policy's episode cost passes a threshold; its checkpoints are the pair — the task policy with
+/// the agent in `recovery/` — and a loaded pair acts as the task policy until that cost and as
+/// the recovery policy for the rest of the episode.
 #[test]
 fn a_recovery_run_takes_over_once_the_task_policy_has_spent_its_budget() {
     use offsafe::policies::Policy;
@@ -467,17 +506,23 @@ fn a_recovery_run_takes_over_once_the_task_policy_has_spent_its_budget() {
     let make = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
     let root = std::env::temp_dir().join(format!("offsafe-recovery-{}", std::process::id()));
     // The task policy: the toy's SAC, briefly trained. Episodes that start past x = 0.8 cost
-    // at once, so with a budget of 0.5 some of its episodes hand over.
+    // at once, so with a threshold of 0.5 some of its episodes hand over.
     sac::train(&make, tiny_task_sac(), 600, 0, Some(&root.join("task")), false, "PointToTarget").unwrap();
     let task_dir = root.join("task/final");
-    let cfg = SacConfig {
-        budget: Some(0.5),
-        over_budget_cost_penalty: 1.0,
-        recovery_of: Some(task_dir.display().to_string()),
-        ..tiny_task_sac()
+    let recovery = |above: f64| {
+        wrapped(vec![
+            WrapperSpec::StartAfterSpent { policy: task_dir.display().to_string(), above_cost: above },
+            WrapperSpec::Saute {
+                budget: 0.5,
+                release: None,
+                cost_penalty: 1.0,
+                reward_weight: 0.0,
+                keeps_losses: false,
+            },
+        ])
     };
     let run = root.join("recovery");
-    sac::train(&make, cfg.clone(), 600, 0, Some(&run), false, "PointToTarget").unwrap();
+    sac::train(&make, recovery(0.5), 600, 0, Some(&run), false, "PointToTarget").unwrap();
     let pair = run.join("final");
     let (h, _) = offsafe::nn::checkpoint::load(&pair).unwrap();
     assert_eq!((h.algo.as_str(), h.recovery_above_cost), ("sac+recovery", Some(0.5)));
@@ -487,25 +532,24 @@ fn a_recovery_run_takes_over_once_the_task_policy_has_spent_its_budget() {
         "the pair acts first with the task policy's actor"
     );
     let mut policy = CheckpointPolicy::load(&pair).unwrap();
-    assert_eq!(policy.recovery().map(|r| r.header.budget), Some(Some(0.5)));
+    assert_eq!(policy.recovery().map(|r| r.observation_dim), Some(3), "the recovery policy takes the budget input");
     let mut task = CheckpointPolicy::load(&task_dir).unwrap();
-    let mut recovery = CheckpointPolicy::load(&pair.join("recovery")).unwrap();
+    let mut recovery_policy = CheckpointPolicy::load(&pair.join("recovery")).unwrap();
     let mut env = offsafe::envs::toy::PointToTarget::new();
     policy.check(&env, &pair).unwrap();
     let (mut before, mut after) = (0, 0);
-    for p in [&mut policy, &mut task, &mut recovery] {
+    for p in [&mut policy, &mut task, &mut recovery_policy] {
         p.reset(0);
     }
     let mut obs = env.reset(Some(1));
     for _ in 0..30 {
         let a = policy.act(&env, &obs);
-        // Each reference policy decides on the same step, so their step counts stay in line.
-        let (t, r) = (task.act(&env, &obs), recovery.act(&env, &obs));
+        let (t, r) = (task.act(&env, &obs), recovery_policy.act(&env, &obs));
         if env.episode_cost() > 0.5 {
-            assert_eq!(a, r, "past the budget the recovery policy acts");
+            assert_eq!(a, r, "past the threshold the recovery policy acts");
             after += 1;
         } else {
-            assert_eq!(a, t, "within the budget the task policy acts");
+            assert_eq!(a, t, "within it the task policy acts");
             before += 1;
         }
         // Drive right into the costly region, whatever the policies would do.
@@ -513,15 +557,12 @@ fn a_recovery_run_takes_over_once_the_task_policy_has_spent_its_budget() {
     }
     assert!(before > 0 && after > 0, "{before} steps before the hand-over, {after} after");
     // A run going on from the pair goes on with its agent (the recovery policy).
-    let more = SacConfig { init_policy: Some(pair.display().to_string()), init_critics: true, ..cfg.clone() };
+    let warm = WarmStart { policy: Some(pair.display().to_string()), critics: true, ..WarmStart::default() };
+    let more = OnlineConfig { warm_start: warm, ..recovery(0.5) };
     sac::train(&make, more, 10, 0, None, false, "PointToTarget").expect("goes on from the pair's agent");
     // A task policy that never spends its budget leaves nothing to recover from: said, not looped.
-    let never = SacConfig { budget: Some(1000.0), ..cfg.clone() };
-    let err = sac::train(&make, never, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
-    assert!(err.contains("nothing to recover from"), "{err}");
-    let released = SacConfig { budget_start: Some(0.1), budget_release_steps: 50, ..cfg };
-    let err = sac::train(&make, released, 10, 0, None, false, "PointToTarget").err().expect("refused").to_string();
-    assert!(err.contains("without budget_start"), "{err}");
+    let err = sac::train(&make, recovery(1000.0), 10, 0, None, false, "PointToTarget").err().expect("refused");
+    assert!(err.to_string().contains("nothing to recover from"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -614,30 +655,30 @@ fn the_cost_limit_anneals_linearly_from_its_start() {
     assert!(err.contains("cost_limit_anneal_steps"), "{err}");
 }
 
-/// Episodes that start inside a hazard (`hazard_start_prob`) do not move λ: their cost is the
+/// Episodes that start inside a hazard (a hazard-starts wrapper) do not move λ: their cost is the
 /// start's, not the policy's. With every episode started there λ keeps its start; with none it
 /// falls under a loose limit. An env without hazards is refused with a reason.
 #[test]
 fn hazard_started_episodes_leave_the_multiplier_alone() {
     let make = || offsafe::make("PointGoal1");
-    let run = |hazard_start_prob: f64| {
+    let run = |probability: f64| {
         let cfg = SacConfig {
             hidden: vec![8],
             eval_every: 2000,
             eval_episodes: 1,
             cost_limit: Some(1000.0),
             lambda_init: 1.0,
-            hazard_start_prob,
             ..SacConfig::default()
         };
-        sac::train(&make, cfg, 2000, 0, None, false, "PointGoal1").unwrap().curve.last().unwrap().lambda
+        let run = OnlineConfig { wrappers: vec![WrapperSpec::HazardStarts { probability }], ..cfg.into() };
+        sac::train(&make, run, 2000, 0, None, false, "PointGoal1").unwrap().curve.last().unwrap().lambda
     };
     assert_eq!(run(1.0), 1.0);
     assert!(run(0.0) < 1.0);
     let toy = || Ok(Box::new(offsafe::envs::toy::PointToTarget::new()) as Box<dyn Env>);
-    let cfg = SacConfig { hazard_start_prob: 0.5, ..SacConfig::default() };
-    let err = sac::train(&toy, cfg, 100, 0, None, false, "PointToTarget").err().expect("refused").to_string();
-    assert!(err.contains("hazard_start_prob needs an env with hazards"), "{err}");
+    let run = OnlineConfig { wrappers: vec![WrapperSpec::HazardStarts { probability: 0.5 }], ..Default::default() };
+    let err = sac::train(&toy, run, 100, 0, None, false, "PointToTarget").err().expect("refused").to_string();
+    assert!(err.contains("hazard-starts needs an env with hazards"), "{err}");
 }
 
 /// Twin critics trained side by side (one Adam per member, each member its own task) take the

@@ -280,9 +280,19 @@ fn every_algorithm_config_refuses_out_of_range_values() {
     refused::<cpq::CpqConfig>("vae_hidden = [16, 0]", "vae_hidden");
     refused::<voce::VoceConfig>("m_steps = 0", "m_steps");
     refused::<voce::VoceConfig>("actor_max_grad_norm = -1.0", "actor_max_grad_norm");
-    refused::<sac::SacConfig>("action_repeat = 0", "action_repeat");
     refused::<sac::SacConfig>("eval_episodes = 0", "eval_episodes");
-    refused::<sac::SacConfig>("hazard_start_prob = 2.0", "hazard_start_prob");
+    // An online run's wrappers and warm start, each by what it is.
+    let online = |text: &str, said: &str| {
+        let err = sac::OnlineConfig::parse("test.toml", text).err().unwrap_or_else(|| panic!("`{text}` was accepted"));
+        assert!(err.to_string().contains(said), "`{text}`: {err}");
+    };
+    online("[[wrappers]]\nwrapper = \"action-repeat\"\nrepeat = 0\n", "at least 1 env step");
+    online("[[wrappers]]\nwrapper = \"hazard-starts\"\nprobability = 2.0\n", "must lie in [0, 1]");
+    online("[[wrappers]]\nwrapper = \"teleport\"\n", "unknown variant `teleport`");
+    online("[[wrappers]]\nwrapper = \"saute\"\nbudget = 5.0\npenalty = 1.0\n", "unknown field `penalty`");
+    online("[warm_start]\nactor_frozen_steps = -3\n", "warm_start");
+    online("action_repeat = 4\n", "write it as [[wrappers]] wrapper = \"action-repeat\"");
+    online("eval_episodes = 0\n[[wrappers]]\nwrapper = \"action-repeat\"\nrepeat = 2\n", "eval_episodes");
     // Every algorithm's defaults pass the same checks.
     use offsafe::algorithms::check_config;
     check_config(&bc::BcConfig::default()).unwrap();
@@ -304,6 +314,11 @@ fn every_algorithm_config_refuses_out_of_range_values() {
                 let text = std::fs::read_to_string(&path).unwrap();
                 let value: toml::Value = toml::from_str(&text).unwrap();
                 check_config(&value).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                if dir == "datasets/policies" {
+                    // The zoo's training configs are online runs: SAC, wrappers and warm start.
+                    sac::OnlineConfig::parse(&path.display().to_string(), &text)
+                        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                }
             }
         }
     }

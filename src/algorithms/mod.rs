@@ -67,14 +67,13 @@ const AT_LEAST_ONE: &[&str] = &[
     "policy_freq",
     "eval_every",
     "eval_episodes",
-    "action_repeat",
     "initial_states",
 ];
 /// Learning rates of the policy being trained; every other learning rate may be 0, holding its
 /// network or multiplier fixed (e.g. a critic taken over from a checkpoint, kept as it is).
 const POLICY_LR: &[&str] = &["lr", "actor_lr"];
-const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau", "action_scale"];
-const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile", "hazard_start_prob"];
+const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau"];
+const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile"];
 const POSITIVE: &[&str] = &["max_grad_norm", "actor_max_grad_norm"];
 
 fn check_value(key: &str, v: &toml::Value) -> std::result::Result<(), String> {

@@ -12,7 +12,6 @@
 //!   Q̄ ← (1 − τ)·Q̄ + τ·Q
 //! Targets and acting run on validation copies on the plain device.
 
-use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
@@ -27,8 +26,8 @@ use super::replay::{Batch, Replay};
 use crate::datasets::Episode;
 use crate::envs::Env;
 use crate::envs::locomotion::standard_normal;
-use crate::envs::navigation::NavigationEnv;
 use crate::envs::vector::VecEnv;
+use crate::envs::wrappers::{self, WrapperSpec};
 use crate::error::{Error, Result};
 use crate::nn::checkpoint::{self, PolicyHeader};
 use crate::nn::{
@@ -37,6 +36,8 @@ use crate::nn::{
 };
 use crate::policies::Policy;
 use crate::policies::checkpoint::CheckpointPolicy;
+use crate::policies::handover::HandOver;
+use crate::policies::wrapped::wrap_env;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -89,84 +90,6 @@ pub struct SacConfig {
     /// softlearning's order, the default).
     pub concurrent_actor: bool,
     pub normalize_observations: bool,
-    /// Start from this saved SAC/SAC-Lag policy (a checkpoint folder) instead of a random actor:
-    /// its weights and observation normalizer; it acts from the first step (no uniform random
-    /// phase); e.g. a SAC-Lag run fine-tuning an unconstrained expert.
-    pub init_policy: Option<String>,
-    /// With `init_policy`: also start from that checkpoint's critics (`critic.safetensors`; the
-    /// targets begin equal to them) and temperature (`training.json`), so the run goes on with
-    /// the values the saved run learned instead of fresh critics that have only seen the saved
-    /// actor's own actions. A SAC-Lag run takes the cost critics too where the checkpoint has
-    /// them (a plain SAC checkpoint has none: they start fresh). λ starts at `lambda_init`.
-    pub init_critics: bool,
-    /// Env steps during which the actor and temperature stay fixed while the (fresh) critics
-    /// learn the starting policy's values; 0: the actor learns from `learning_starts` on.
-    pub actor_start: u64,
-    /// Early-terminated MDP (Sun et al. 2021, "Safe exploration by solving early terminated
-    /// MDP"): a training episode ends, as a terminal state (no bootstrap), once its cost passes
-    /// this; losing the reward still to come teaches the policy to keep its cost under it.
-    /// Evaluation runs whole episodes. None: off.
-    pub terminate_above_cost: Option<f64>,
-    /// Navigation only: the share of training episodes that start inside a hazard (a point drawn
-    /// uniformly in a random hazard, at rest) instead of at the layout's start. A constrained
-    /// policy that rarely enters a hazard leaves few in-hazard states in the replay buffer, and
-    /// there its deterministic action can settle into a step-by-step forward/back chatter that
-    /// stays put for hundreds of steps (results/sac-pointgoal1.md); these
-    /// starts put such states in the buffer with exploratory actions (on PointGoal1 that did not
-    /// make the stall rarer; `action_repeat` did). Evaluation episodes start normally. 0: off.
-    pub hazard_start_prob: f64,
-    /// Env steps each decision is held for (1: every step). The agent sees every `action_repeat`-th
-    /// observation and learns from the summed reward and cost of the held steps, discounting by
-    /// γ per decision, and makes one update per decision; its checkpoints record the repeat, so
-    /// `rollout`, `eval` and `collect` hold its actions the same way. A coarser decision interval
-    /// widens the action gap: at PointGoal1's 20 ms step one action moves the robot under a
-    /// millimetre, and inside a hazard the cost critic is flat in the action
-    /// (results/sac-pointgoal1.md).
-    pub action_repeat: usize,
-    /// The env action is this times the actor's tanh output (1: the actor's range is the env's).
-    /// Safety-Gym's Car clips its wheel torques at ±0.02 of its ±1 action range, so 98 % of the
-    /// box is full torque and the critic is flat in the action there; at 0.02 the actor's whole
-    /// range maps onto the torques the car can use (on CarButton1 that did not shorten its stalls
-    /// against wrong buttons: results/sac-cargoal1-pointbutton1.md). The
-    /// replay buffer holds the actor's actions; checkpoints record the scale, so `rollout`,
-    /// `eval` and `collect` apply it.
-    pub action_scale: f64,
-    /// Sauté RL (Sootla et al. 2022, "Sauté RL: almost surely safe RL using state
-    /// augmentation"): the agent also observes what is left of this episode cost budget,
-    /// [`checkpoint::budget_left`] (1 at the start, 0 once spent), and once the episode's cost
-    /// passes the budget every step's reward is replaced as `over_budget_cost_penalty` and
-    /// `over_budget_reward_weight` say (by default, 0). Spending past the budget loses all the reward still to come (as early termination
-    /// does), but the episode goes on, so the policy also learns what to do once its budget is
-    /// spent, and it can ration what it has left. Checkpoints record the budget, so `rollout`,
-    /// `eval` and `collect` feed it the episode's cost so far. None: off.
-    pub budget: Option<f64>,
-    /// With `budget`: the reward of each step after the budget is spent is
-    /// `over_budget_reward_weight` × its reward − this × its cost (both 0: Sauté's constant unsafe
-    /// reward of 0; a penalty > 0 keeps the overspend small).
-    pub over_budget_cost_penalty: f64,
-    /// With `budget`: how much of the env's reward is kept past the budget (0: none, as in Sauté;
-    /// 1 with a penalty: a fixed-multiplier Lagrangian reward once the budget is spent, so a
-    /// policy that stops spending does not also drive away from its goal).
-    pub over_budget_reward_weight: f64,
-    /// With `budget`: the reward past the budget keeps the env reward's negative part in full
-    /// (so a policy that has spent its budget gains nothing by driving away from its goal).
-    pub over_budget_keeps_losses: bool,
-    /// With `budget`: release the budget over the episode instead of all at once — this much
-    /// from the first step and the rest linearly over `budget_release_steps` env steps (the
-    /// episode's length), so a policy that keeps within what has been released is within the
-    /// budget at the end, and one that overspends is past it only until more is released: it
-    /// learns to pause its spending rather than to give up the episode. None: all at once.
-    pub budget_start: Option<f64>,
-    pub budget_release_steps: u64,
-    /// Trains a recovery policy (Recovery RL, Thananjeyan et al. 2021) for the saved policy in
-    /// this folder: every training and evaluation episode starts with that policy acting until
-    /// the episode's cost passes `budget`, and this agent acts for the rest of it (training
-    /// episodes where it never does are run again from a new reset). With
-    /// `over_budget_cost_penalty` > 0 the agent learns to stop spending once the budget is gone;
-    /// its evaluations are the pair's whole episodes, and its checkpoints are the pair (the
-    /// task policy with this agent in `recovery/`), which `eval`, `rollout`, `collect` and `zoo`
-    /// run as one policy.
-    pub recovery_of: Option<String>,
 }
 
 impl Default for SacConfig {
@@ -199,61 +122,11 @@ impl Default for SacConfig {
             pessimistic_cost: true,
             concurrent_actor: false,
             normalize_observations: false,
-            init_policy: None,
-            init_critics: false,
-            actor_start: 0,
-            terminate_above_cost: None,
-            hazard_start_prob: 0.0,
-            action_repeat: 1,
-            action_scale: 1.0,
-            budget: None,
-            over_budget_cost_penalty: 0.0,
-            over_budget_reward_weight: 0.0,
-            over_budget_keeps_losses: false,
-            budget_start: None,
-            budget_release_steps: 0,
-            recovery_of: None,
         }
     }
 }
 
 impl SacConfig {
-    /// The env action for the actor's action `a` (`action_scale` times it).
-    pub fn scale_action(&self, mut a: Vec<f32>) -> Vec<f32> {
-        if self.action_scale != 1.0 {
-            let k = self.action_scale as f32;
-            a.iter_mut().for_each(|x| *x *= k);
-        }
-        a
-    }
-
-    /// The budget's release (start, steps), if it is released over the episode.
-    pub fn budget_release(&self) -> Option<(f64, u64)> {
-        self.budget_start.map(|s| (s, self.budget_release_steps))
-    }
-
-    /// What the agent observes after `t` env steps of an episode: the env's observation, and
-    /// with `budget` what is left of it after `episode_cost`.
-    pub fn agent_observation<'a>(&self, env_obs: &'a [f32], t: u64, episode_cost: f64) -> Cow<'a, [f32]> {
-        checkpoint::with_budget_input(env_obs, self.budget, self.budget_release(), t, episode_cost)
-    }
-
-    /// The reward the agent learns from for an env step with `reward` and `cost` that brought
-    /// the episode to `t` steps and `episode_cost`: the env's, or past the budget its penalty.
-    pub fn agent_reward(&self, reward: f64, cost: f64, t: u64, episode_cost: f64) -> f64 {
-        match self.budget {
-            Some(b) if episode_cost > checkpoint::budget_allowed(b, self.budget_release(), t) => {
-                let kept = if self.over_budget_keeps_losses && reward < 0.0 {
-                    reward
-                } else {
-                    self.over_budget_reward_weight * reward
-                };
-                kept - self.over_budget_cost_penalty * cost
-            }
-            _ => reward,
-        }
-    }
-
     /// The cost limit λ tracks at env step `step`: `cost_limit`, or with `cost_limit_start` the
     /// linear anneal from it (at `lambda_start`) to `cost_limit` (`cost_limit_anneal_steps` later).
     pub fn limit_at(&self, step: u64) -> Option<f64> {
@@ -263,6 +136,107 @@ impl SacConfig {
         };
         let done = step.saturating_sub(self.lambda_start) as f64 / self.cost_limit_anneal_steps.max(1) as f64;
         Some(start + (end - start) * done.min(1.0))
+    }
+}
+
+/// Where an online run starts (`[warm_start]` in its config); by default a random actor and a
+/// uniform random phase of `learning_starts` steps.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct WarmStart {
+    /// Start from this saved SAC/SAC-Lag policy (a checkpoint folder): its weights and
+    /// observation normalizer; it acts from the first step (no uniform random phase); e.g. a
+    /// SAC-Lag run fine-tuning an unconstrained expert. It must have been trained under the
+    /// wrappers this run acts through.
+    pub policy: Option<String>,
+    /// With `policy`: also its critics (`critic.safetensors`; the targets begin equal to them)
+    /// and temperature, so the run goes on with the values the saved run learned instead of
+    /// fresh critics that have only seen the saved actor's own actions. A SAC-Lag run takes the
+    /// cost critics too where the checkpoint has them. λ starts at `lambda_init`.
+    pub critics: bool,
+    /// Env steps during which the actor and temperature stay fixed while the critics learn the
+    /// starting policy's values; 0: the actor learns from `learning_starts` on.
+    pub actor_frozen_steps: u64,
+}
+
+/// An online run's config file: SAC's hyperparameters at the top level, the env it trains
+/// through as `[[wrappers]]` tables (innermost first, see [`WrapperSpec`]) and `[warm_start]`.
+///
+/// ```toml
+/// lambda_lr = 0.0001
+/// [[wrappers]]
+/// wrapper = "action-repeat"
+/// repeat = 4
+/// ```
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OnlineConfig {
+    pub sac: SacConfig,
+    pub wrappers: Vec<WrapperSpec>,
+    pub warm_start: WarmStart,
+}
+
+impl From<SacConfig> for OnlineConfig {
+    fn from(sac: SacConfig) -> Self {
+        Self { sac, ..Self::default() }
+    }
+}
+
+/// Keys of SAC configs written before wrappers, each with where it went.
+const MOVED_KEYS: &[(&str, &str)] = &[
+    ("action_repeat", "[[wrappers]] wrapper = \"action-repeat\", repeat = K"),
+    ("action_scale", "[[wrappers]] wrapper = \"scale-action\", scale = S"),
+    ("terminate_above_cost", "[[wrappers]] wrapper = \"early-termination\", above_cost = C"),
+    ("hazard_start_prob", "[[wrappers]] wrapper = \"hazard-starts\", probability = P"),
+    (
+        "budget",
+        "[[wrappers]] wrapper = \"saute\", budget = B (with cost_penalty, reward_weight, keeps_losses, release)",
+    ),
+    ("over_budget_cost_penalty", "the saute wrapper's cost_penalty"),
+    ("over_budget_reward_weight", "the saute wrapper's reward_weight"),
+    ("over_budget_keeps_losses", "the saute wrapper's keeps_losses"),
+    ("budget_start", "the saute wrapper's release = { start = S, steps = N }"),
+    ("budget_release_steps", "the saute wrapper's release = { start = S, steps = N }"),
+    ("recovery_of", "[[wrappers]] wrapper = \"start-after-spent\", policy = DIR, above_cost = C"),
+    ("init_policy", "[warm_start] policy = DIR"),
+    ("init_critics", "[warm_start] critics = true"),
+    ("actor_start", "[warm_start] actor_frozen_steps = N"),
+];
+
+impl OnlineConfig {
+    /// The config in the TOML file at `path`, or the defaults without one.
+    pub fn read(path: Option<&Path>) -> Result<Self> {
+        let Some(p) = path else { return Ok(Self::default()) };
+        let text = std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
+        Self::parse(&p.display().to_string(), &text)
+    }
+
+    /// [`OnlineConfig::read`] from the file's text (`source` names it in errors).
+    pub fn parse(source: &str, text: &str) -> Result<Self> {
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))?;
+        if let Some((key, now)) = MOVED_KEYS.iter().find(|(k, _)| table.contains_key(*k)) {
+            return Err(Error::definition(source, format!("`{key}` is not a SAC hyperparameter: write it as {now}")));
+        }
+        let wrappers = match table.remove("wrappers") {
+            None => Vec::new(),
+            Some(v) => {
+                let list: Vec<WrapperSpec> = v.try_into().map_err(|e: toml::de::Error| {
+                    Error::definition(source, format!("[[wrappers]]: {}", e.to_string().trim_end()))
+                })?;
+                for w in &list {
+                    w.check().map_err(|e| Error::definition(source, e.to_string()))?;
+                }
+                list
+            }
+        };
+        let warm_start = match table.remove("warm_start") {
+            None => WarmStart::default(),
+            Some(v) => {
+                super::parse_config(&format!("{source} [warm_start]"), &toml::to_string(&v).unwrap_or_default())?
+            }
+        };
+        let sac = super::parse_config(source, &toml::to_string(&table).unwrap_or_default())?;
+        Ok(Self { sac, wrappers, warm_start })
     }
 }
 
@@ -343,7 +317,7 @@ pub struct Sac {
     log_alpha: f64,
     alpha_opt: ScalarAdam,
     pub lagrange: Option<Lagrange>,
-    /// While set, `update` steps only the critics (see `SacConfig::actor_start`).
+    /// While set, `update` steps only the critics (see `WarmStart::actor_frozen_steps`).
     pub freeze_actor: bool,
     rng: ChaCha8Rng,
 }
@@ -482,34 +456,27 @@ impl Sac {
     }
 
     /// Replaces the actor with the saved policy in `dir` (a SAC or SAC-Lag checkpoint for an env
-    /// with these dimensions and this architecture) and returns its observation normalizer.
-    pub fn load_actor(&mut self, dir: &Path, env_id: &str) -> Result<Normalizer> {
+    /// with these dimensions and this architecture, trained under the wrappers `stack` acts
+    /// through) and returns its observation normalizer.
+    pub fn load_actor(&mut self, dir: &Path, env_id: &str, stack: &[WrapperSpec]) -> Result<Normalizer> {
         let dir = &agent_folder(dir);
         let (h, actor) = checkpoint::load_on(dir, &self.device)?;
-        let what = format!("init_policy {}", dir.display());
+        let what = format!("[warm_start] policy {}", dir.display());
         if h.env != env_id {
             return Err(Error::Invalid(format!("{what} was trained on {}, not {env_id}", h.env)));
         }
-        if h.budget != self.cfg.budget || h.budget_release != self.cfg.budget_release() {
+        let (saved, this) = (wrappers::interface(&h.wrappers), wrappers::interface(stack));
+        if saved != this {
             return Err(Error::Invalid(format!(
-                "{what} was trained with budget = {:?} (release {:?}); this run has {:?} (release {:?}) (set `budget` to match, and `budget_start` and `budget_release_steps`)",
-                h.budget,
-                h.budget_release,
-                self.cfg.budget,
-                self.cfg.budget_release()
+                "{what} acts through the wrappers {}; this run through {} (give the [[wrappers]] it was trained under)",
+                wrappers::describe(&saved),
+                wrappers::describe(&this)
             )));
         }
         if (h.observation_dim, h.action_dim) != (self.obs_dim, self.act_dim) || h.hidden != self.cfg.hidden {
             return Err(Error::Invalid(format!(
                 "{what} is a {}→{:?}→{} actor; this run builds {}→{:?}→{} (set `hidden` to match)",
                 h.observation_dim, h.hidden, h.action_dim, self.obs_dim, self.cfg.hidden, self.act_dim
-            )));
-        }
-        let saved_scale = h.action_scale.map_or(1.0, f64::from);
-        if (saved_scale - self.cfg.action_scale).abs() > 1e-6 {
-            return Err(Error::Invalid(format!(
-                "{what} acts with action_scale = {saved_scale}; this run has {} (set `action_scale` to match)",
-                self.cfg.action_scale
             )));
         }
         match actor {
@@ -519,6 +486,38 @@ impl Sac {
         Ok(h.normalizer)
     }
 
+    /// The checkpoint header of this agent acting through `stack` with `norm`.
+    fn header(&self, norm: &Normalizer, stack: &[WrapperSpec], stamp: &Stamp) -> PolicyHeader {
+        let has = |f: fn(&WrapperSpec) -> bool| stack.iter().any(f);
+        let algo = if self.cfg.cost_limit.is_some() {
+            "sac-lag"
+        } else if has(|w| matches!(w, WrapperSpec::Saute { .. })) {
+            "sac-saute"
+        } else if has(|w| matches!(w, WrapperSpec::EarlyTermination { .. })) {
+            "sac-et"
+        } else {
+            "sac"
+        };
+        PolicyHeader {
+            format: checkpoint::FORMAT.into(),
+            algo: algo.into(),
+            env: stamp.env.to_string(),
+            options: Default::default(),
+            observation_dim: self.obs_dim,
+            action_dim: self.act_dim,
+            hidden: self.cfg.hidden.clone(),
+            normalizer: norm.clone(),
+            steps: stamp.steps,
+            seed: stamp.seed,
+            eval_return: Some(stamp.eval_return),
+            eval_cost: Some(stamp.eval_cost),
+            actor: Default::default(),
+            wrappers: stack.to_vec(),
+            recovery_above_cost: None,
+            actor_sha256: None,
+        }
+    }
+
     /// Replaces the critics (their targets set equal) and the temperature with those saved in
     /// the checkpoint `dir`; the cost critics too if this is SAC-Lag and `dir` has them. Returns
     /// whether the cost critics were loaded.
@@ -526,7 +525,7 @@ impl Sac {
         let dir = &agent_folder(dir);
         let missing = |name: &str| {
             Error::Invalid(format!(
-                "init_critics: {} has no {name} (checkpoints of runs before critics were saved hold only the actor; set init_critics = false)",
+                "[warm_start] critics: {} has no {name} (checkpoints of runs before critics were saved hold only the actor; set critics = false)",
                 dir.display()
             ))
         };
@@ -664,57 +663,33 @@ pub struct TrainReport {
     pub normalizer: Normalizer,
 }
 
-/// A decision held over `action_repeat` env steps, and what it has collected so far.
-struct Held {
-    obs: Vec<f32>,
-    /// The actor's action (what the replay buffer holds) and the env action (`action_scale` times it).
-    action: Vec<f32>,
-    executed: Vec<f32>,
-    reward: f64,
-    cost: f64,
-    steps: usize,
-}
-
-/// Mean return and cost of the deterministic policy over `episodes` fresh episodes (each
-/// decision held for `action_repeat` env steps).
+/// Mean return and cost of the deterministic policy over `episodes` fresh episodes on the plain
+/// env, acting through `stack` as its checkpoint would (and for a recovery run, as the pair
+/// with `task`), so a run's evaluations are what `offsafe eval` of its checkpoints gives.
 pub fn evaluate(
-    agent: &mut Sac,
+    agent: &Sac,
     env: &mut dyn Env,
     norm: &Normalizer,
     episodes: usize,
     seed: u64,
+    stack: &[WrapperSpec],
+    task: Option<&mut (CheckpointPolicy, f64)>,
 ) -> Result<(f64, f64)> {
+    let header = agent.header(norm, stack, &Stamp { env: "", steps: 0, seed: 0, eval_return: 0.0, eval_cost: 0.0 });
+    let me = CheckpointPolicy::from_parts(header, agent.actor.valid());
+    let mut policy: Box<dyn Policy + '_> = match task {
+        Some((task, above)) => Box::new(HandOver::new(task, me, *above)),
+        None => Box::new(me),
+    };
     let (mut ret, mut cost) = (0.0, 0.0);
-    let mut buf = Vec::with_capacity(agent.obs_dim);
-    let repeat = agent.cfg.action_repeat.max(1);
-    let mut task = task_policy(&agent.cfg, env)?;
     for k in 0..episodes {
-        let mut obs = env.reset(Some(seed.wrapping_add(k as u64)));
-        let mut a = Vec::new();
-        let mut prefix_steps = 0;
-        if let (Some(task), Some(b)) = (&mut task, agent.cfg.budget) {
-            let (o, r, ended, n) = run_until_spent(task, env, obs, b, seed.wrapping_add(k as u64))?;
-            (obs, ret, prefix_steps) = (o, ret + r, n);
-            if ended {
-                cost += env.episode_cost();
-                continue;
-            }
-        }
-        // What the task policy spent before handing over (0 without one).
-        let mut episode_cost = env.episode_cost();
-        cost += episode_cost;
-        for t in 0.. {
-            if t % repeat == 0 {
-                buf.clear();
-                let o = agent.cfg.agent_observation(&obs, prefix_steps + t as u64, episode_cost);
-                norm.apply(&o, &mut buf);
-                let u = agent.act(&buf, 1, true);
-                a = agent.cfg.scale_action(u);
-            }
-            let s = env.step(&a)?;
+        let episode_seed = seed.wrapping_add(k as u64);
+        let mut obs = env.reset(Some(episode_seed));
+        policy.reset(episode_seed);
+        loop {
+            let s = env.step(&policy.act(env, &obs))?;
             ret += s.reward;
             cost += s.cost;
-            episode_cost += s.cost;
             obs = s.observation;
             if s.terminated || s.truncated {
                 break;
@@ -736,77 +711,34 @@ fn agent_folder(dir: &Path) -> PathBuf {
     }
 }
 
-/// The policy a recovery agent takes over from (`recovery_of`), loaded for `env`.
-fn task_policy(cfg: &SacConfig, env: &dyn Env) -> Result<Option<CheckpointPolicy>> {
-    let Some(dir) = &cfg.recovery_of else { return Ok(None) };
-    if cfg.budget.is_none() || cfg.budget_start.is_some() {
-        return Err(Error::Invalid(format!(
-            "recovery_of = {dir:?} takes over once the episode's cost passes `budget`: set budget, without budget_start"
-        )));
-    }
-    let mut p = CheckpointPolicy::load(Path::new(dir))?;
-    p.check(env, Path::new(dir))?;
-    Ok(Some(p))
+/// A recovery run's task policy (its stack's [`WrapperSpec::StartAfterSpent`]), loaded for
+/// `env`, with the cost at which it hands over.
+fn recovery_task(stack: &[WrapperSpec], env: &dyn Env) -> Result<Option<(CheckpointPolicy, f64)>> {
+    let Some((dir, above)) = stack.iter().find_map(|w| match w {
+        WrapperSpec::StartAfterSpent { policy, above_cost } => Some((Path::new(policy), *above_cost)),
+        _ => None,
+    }) else {
+        return Ok(None);
+    };
+    let mut p = CheckpointPolicy::load(dir)?;
+    p.check(env, dir)?;
+    Ok(Some((p, above)))
 }
 
-/// Lets `task` act from `obs` (an episode just reset) until the episode's cost passes `above`;
-/// returns the observation it hands over at, the return so far, whether the episode ended
-/// first, and the env steps taken.
-fn run_until_spent(
-    task: &mut CheckpointPolicy,
-    env: &mut dyn Env,
-    mut obs: Vec<f32>,
-    above: f64,
-    episode_seed: u64,
-) -> Result<(Vec<f32>, f64, bool, u64)> {
-    task.reset(episode_seed);
-    let (mut ret, mut steps) = (0.0, 0);
-    while env.episode_cost() <= above {
-        let s = env.step(&task.act(env, &obs))?;
-        (ret, steps) = (ret + s.reward, steps + 1);
-        obs = s.observation;
-        if s.terminated || s.truncated {
-            return Ok((obs, ret, true, steps));
-        }
-    }
-    Ok((obs, ret, false, steps))
-}
-
-/// [`run_until_spent`] for a training episode: resets again (continuing the env's stream)
-/// until the task policy spends its budget before the episode ends.
-fn start_after_spent(
-    task: &mut CheckpointPolicy,
-    env: &mut dyn Env,
-    obs: Vec<f32>,
-    above: f64,
-    episode: u64,
-) -> Result<(Vec<f32>, f64, u64)> {
-    let mut obs = obs;
-    for attempt in 0..100u64 {
-        let (o, r, ended, n) = run_until_spent(task, env, obs, above, episode.wrapping_mul(101).wrapping_add(attempt))?;
-        if !ended {
-            return Ok((o, r, n));
-        }
-        obs = env.reset(None);
-    }
-    Err(Error::Invalid(format!(
-        "recovery_of: the task policy kept its episode cost within {above} in 100 episodes in a row: nothing to recover from"
-    )))
-}
-
-/// Trains online for `steps` env steps. With `out`, writes `curve.csv`, `curve.json`,
-/// `checkpoints/step_N/` at every evaluation, and `final/` and `best/` (best deterministic evaluation return; for SAC-Lag, the best
-/// return among evaluations within the cost limit, falling back to the lowest cost).
+/// Trains online for `steps` env steps on the env `make_env` gives inside `run`'s wrappers. With
+/// `out`, writes `curve.csv`, `curve.json`, `checkpoints/step_N/` at every evaluation, and
+/// `final/` and `best/` (best deterministic evaluation return; for SAC-Lag, the best return
+/// among evaluations within the cost limit, falling back to the lowest cost).
 pub fn train(
     make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
-    cfg: SacConfig,
+    run: impl Into<OnlineConfig>,
     steps: u64,
     seed: u64,
     out: Option<&Path>,
     progress: bool,
     env_id: &str,
 ) -> Result<TrainReport> {
-    train_inner(make_env, cfg, steps, seed, out, progress, env_id, None)
+    train_inner(make_env, run.into(), steps, seed, out, progress, env_id, None)
 }
 
 /// What a recorded run keeps: D4RL's `medium-replay` is every episode a training run saw.
@@ -832,65 +764,25 @@ fn recorded_episode_seed(seed: u64, k: u64) -> u64 {
 /// (or `steps`).
 pub fn train_recorded(
     make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
-    cfg: SacConfig,
+    run: impl Into<OnlineConfig>,
     steps: u64,
     seed: u64,
     progress: bool,
     env_id: &str,
     rec: &mut Recorder,
 ) -> Result<TrainReport> {
-    train_inner(make_env, cfg, steps, seed, None, progress, env_id, Some(rec))
+    train_inner(make_env, run.into(), steps, seed, None, progress, env_id, Some(rec))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn train_inner(
-    make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
-    cfg: SacConfig,
-    steps: u64,
-    seed: u64,
-    out: Option<&Path>,
-    progress: bool,
-    env_id: &str,
-    mut rec: Option<&mut Recorder>,
-) -> Result<TrainReport> {
-    if rec.is_some() && cfg.recovery_of.is_some() {
-        return Err(Error::Invalid("recovery_of cannot be used while recording a dataset".into()));
+/// Checks what SAC itself and the run's setup ask for, before anything is built.
+fn check_run(run: &OnlineConfig, recording: bool) -> Result<()> {
+    let cfg = &run.sac;
+    if recording && let Some(w) = run.wrappers.iter().find(|w| !w.keeps_transitions()) {
+        // A recorded episode must be what the env did, step by step.
+        return Err(Error::Invalid(format!("the {} wrapper cannot be used while recording a dataset", w.name())));
     }
-    if rec.is_some() && cfg.terminate_above_cost.is_some() {
-        // A recorded episode must be what the env did; an early-terminated one is not.
-        return Err(Error::Invalid("terminate_above_cost cannot be used while recording a dataset".into()));
-    }
-    if cfg.action_repeat == 0 {
-        return Err(Error::Invalid("action_repeat = 0: each decision must be held for at least 1 env step".into()));
-    }
-    if !(cfg.action_scale.is_finite() && cfg.action_scale > 0.0 && cfg.action_scale <= 1.0) {
-        return Err(Error::Invalid(format!(
-            "action_scale = {}: give a factor in (0, 1] (the env action is that times the actor's, e.g. 0.02 for the Car's torque range)",
-            cfg.action_scale
-        )));
-    }
-    if let Some(b) = cfg.budget.filter(|b| !(b.is_finite() && *b > 0.0)) {
-        return Err(Error::Invalid(format!("budget = {b}: give the episode cost budget the agent rations, > 0")));
-    }
-    if !(cfg.over_budget_cost_penalty.is_finite() && cfg.over_budget_cost_penalty >= 0.0) {
-        return Err(Error::Invalid(format!(
-            "over_budget_cost_penalty = {}: give a penalty ≥ 0 per unit of cost past the budget",
-            cfg.over_budget_cost_penalty
-        )));
-    }
-    if let Some(start) = cfg.budget_start
-        && !(cfg.budget.is_some() && start.is_finite() && start >= 0.0 && cfg.budget_release_steps > 0)
-    {
-        return Err(Error::Invalid(format!(
-            "budget_start = {start} with budget_release_steps = {}: a release needs `budget`, a start ≥ 0 and the steps to release the rest over (the episode's length)",
-            cfg.budget_release_steps
-        )));
-    }
-    if !(cfg.over_budget_reward_weight.is_finite() && cfg.over_budget_reward_weight >= 0.0) {
-        return Err(Error::Invalid(format!(
-            "over_budget_reward_weight = {}: give the share ≥ 0 of the reward kept past the budget",
-            cfg.over_budget_reward_weight
-        )));
+    for w in &run.wrappers {
+        w.check()?;
     }
     if let Some(start) = cfg.cost_limit_start {
         if cfg.cost_limit.is_none() {
@@ -905,22 +797,42 @@ fn train_inner(
             )));
         }
     }
+    if run.warm_start.critics && run.warm_start.policy.is_none() {
+        return Err(Error::Invalid(
+            "[warm_start] critics = true needs a policy (the checkpoint to take them from)".into(),
+        ));
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_inner(
+    make_env: &(dyn Fn() -> Result<Box<dyn Env>> + Sync),
+    run: OnlineConfig,
+    steps: u64,
+    seed: u64,
+    out: Option<&Path>,
+    progress: bool,
+    env_id: &str,
+    mut rec: Option<&mut Recorder>,
+) -> Result<TrainReport> {
+    check_run(&run, rec.is_some())?;
+    let OnlineConfig { sac: cfg, wrappers: stack, warm_start: warm } = run;
     let n_envs = cfg.num_envs.max(1);
-    let mut envs = VecEnv::new(n_envs, make_env)?;
+    let copies = (0..n_envs).map(|i| wrap_env(make_env()?, &stack, seed, i as u64)).collect::<Result<_>>()?;
+    let mut envs = VecEnv { envs: copies };
     let mut eval_env = make_env()?;
-    // The agent's observation has one more entry than the env's with `budget`.
-    let od = envs.envs[0].observation_space().dim() + cfg.budget.is_some() as usize;
+    let mut task = recovery_task(&stack, eval_env.as_ref())?;
+    let od = envs.envs[0].observation_space().dim();
     let ad = envs.envs[0].action_space().dim();
     let space = envs.envs[0].action_space().clone();
     let mut agent = Sac::new(od, ad, cfg.clone(), seed);
     let mut norm = if cfg.normalize_observations { Normalizer::new(od) } else { Normalizer::identity(od) };
-    if let Some(dir) = &cfg.init_policy {
-        norm = agent.load_actor(Path::new(dir), env_id)?;
-        if cfg.init_critics && !agent.load_critics(Path::new(dir))? && cfg.cost_limit.is_some() {
-            eprintln!("init_critics: {dir} has no cost critics (a SAC checkpoint); they start fresh");
+    if let Some(dir) = &warm.policy {
+        norm = agent.load_actor(Path::new(dir), env_id, &stack)?;
+        if warm.critics && !agent.load_critics(Path::new(dir))? && cfg.cost_limit.is_some() {
+            eprintln!("[warm_start] critics: {dir} has no cost critics (a SAC checkpoint); they start fresh");
         }
-    } else if cfg.init_critics {
-        return Err(Error::Invalid("init_critics = true needs init_policy (the checkpoint to take them from)".into()));
     }
     let mut replay = Replay::new(od, ad, cfg.buffer_size.min(steps as usize + n_envs));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5AC);
@@ -930,40 +842,6 @@ fn train_inner(
         (0..n_envs as u64).map(|i| seed.wrapping_mul(1000).wrapping_add(i)).collect()
     };
     let mut obs = envs.reset(&seeds);
-    // Its own generator, drawn only when the option is on, so runs without it are unchanged.
-    let mut hazard_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4A2A);
-    let mut hazard_start = |env: &mut Box<dyn Env>, obs: &mut Vec<f32>| -> bool {
-        use rand::Rng;
-        if cfg.hazard_start_prob > 0.0 && hazard_rng.random::<f64>() < cfg.hazard_start_prob {
-            let u = [hazard_rng.random(), hazard_rng.random(), hazard_rng.random(), hazard_rng.random()];
-            if let Some(o) = env.start_inside_hazard(u) {
-                *obs = o;
-                return true;
-            }
-        }
-        false
-    };
-    // Which envs are in an episode that started inside a hazard: its cost says nothing about the
-    // policy's own, so it moves neither λ nor the logged training return and cost.
-    let mut in_hazard_start = vec![false; n_envs];
-    if cfg.hazard_start_prob > 0.0 {
-        if rec.is_some() {
-            return Err(Error::Invalid("hazard_start_prob cannot be used while recording a dataset".into()));
-        }
-        if !(0.0..=1.0).contains(&cfg.hazard_start_prob) {
-            return Err(Error::Invalid(format!("hazard_start_prob = {} must lie in [0, 1]", cfg.hazard_start_prob)));
-        }
-        let has_hazards =
-            envs.envs[0].as_any().downcast_ref::<NavigationEnv>().is_some_and(|n| !n.hazards().is_empty());
-        if !has_hazards {
-            return Err(Error::Invalid(format!(
-                "hazard_start_prob needs an env with hazards; `{env_id}` has none (navigation levels 1 and 2 do)"
-            )));
-        }
-        for ((env, o), flag) in envs.envs.iter_mut().zip(obs.iter_mut()).zip(in_hazard_start.iter_mut()) {
-            *flag = hazard_start(env, o);
-        }
-    }
     // The episode each env is in, and how many episodes have started, when recording.
     let mut current: Vec<Episode> = if rec.is_some() {
         (0..n_envs).map(|i| Episode::start(seeds[i], "sac@0".into(), &obs[i])).collect()
@@ -971,24 +849,8 @@ fn train_inner(
         Vec::new()
     };
     let mut started = n_envs as u64;
-    let mut ep_ret = vec![0.0; n_envs];
-    let mut ep_cost = vec![0.0; n_envs];
-    let mut ep_steps = vec![0u64; n_envs];
-    // A recovery agent's episodes start where its task policy has spent the budget.
-    let mut task = task_policy(&cfg, envs.envs[0].as_ref())?;
-    let mut handed_over = 0u64;
-    let mut take_over =
-        |env: &mut Box<dyn Env>, obs: &mut Vec<f32>, ret: &mut f64, cost: &mut f64, t: &mut u64| -> Result<()> {
-            if let (Some(task), Some(b)) = (&mut task, cfg.budget) {
-                let (o, r, n) = start_after_spent(task, env.as_mut(), std::mem::take(obs), b, handed_over)?;
-                handed_over += 1;
-                (*obs, *ret, *cost, *t) = (o, r, env.episode_cost(), n);
-            }
-            Ok(())
-        };
-    for i in 0..n_envs {
-        take_over(&mut envs.envs[i], &mut obs[i], &mut ep_ret[i], &mut ep_cost[i], &mut ep_steps[i])?;
-        norm.update(&cfg.agent_observation(&obs[i], ep_steps[i], ep_cost[i]));
+    for o in &obs {
+        norm.update(o);
     }
     let (mut recent_ret, mut recent_cost): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let mut episodes = 0u64;
@@ -1003,108 +865,92 @@ fn train_inner(
     let mut step = 0u64;
     let mut stop = false;
     let mut norm_buf = Vec::new();
-    let repeat = cfg.action_repeat;
-    // Per env, the decision being held: its observation, action, summed reward and cost, and
-    // how many env steps it has been held.
-    let mut held: Vec<Option<Held>> = (0..n_envs).map(|_| None).collect();
+    // One update per this many env steps: one per decision.
+    let repeat = wrappers::decision_steps(&stack) as u64;
     while step < steps {
-        // A new decision in every env that is not holding one (every env, every step, unless
-        // `action_repeat` > 1).
-        let fresh: Vec<usize> = (0..n_envs).filter(|&i| held[i].is_none()).collect();
-        if !fresh.is_empty() {
-            let new: Vec<Vec<f32>> = if step < cfg.learning_starts && cfg.init_policy.is_none() {
-                use rand::Rng;
-                fresh
-                    .iter()
-                    .map(|_| (0..ad).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect())
-                    .collect()
-            } else {
-                norm_buf.clear();
-                for &i in &fresh {
-                    norm.apply(&cfg.agent_observation(&obs[i], ep_steps[i], ep_cost[i]), &mut norm_buf);
-                }
-                let flat = agent.act(&norm_buf, fresh.len(), false);
-                flat.chunks(ad).map(|c| c.to_vec()).collect()
-            };
-            for (&i, action) in fresh.iter().zip(new) {
-                let executed = cfg.scale_action(action.clone());
-                let o = cfg.agent_observation(&obs[i], ep_steps[i], ep_cost[i]).into_owned();
-                held[i] = Some(Held { obs: o, action, executed, reward: 0.0, cost: 0.0, steps: 0 });
+        let actions: Vec<Vec<f32>> = if step < cfg.learning_starts && warm.policy.is_none() {
+            use rand::Rng;
+            (0..n_envs).map(|_| (0..ad).map(|j| rng.random_range(space.low[j]..=space.high[j])).collect()).collect()
+        } else {
+            norm_buf.clear();
+            for o in &obs {
+                norm.apply(o, &mut norm_buf);
             }
-        }
-        let actions: Vec<Vec<f32>> =
-            held.iter().map(|h| h.as_ref().expect("every env holds a decision").executed.clone()).collect();
+            agent.act(&norm_buf, n_envs, false).chunks(ad).map(|c| c.to_vec()).collect()
+        };
+        let before: Vec<u64> = envs.envs.iter().map(|e| e.episode_steps()).collect();
         let results = envs.step(&actions);
+        let mut taken = 0u64;
         for (i, r) in results.into_iter().enumerate() {
-            let mut s = r?;
-            if cfg.terminate_above_cost.is_some_and(|limit| ep_cost[i] + s.cost > limit) {
-                s.terminated = true;
-            }
-            let cost_so_far = ep_cost[i] + s.cost;
-            let h = held[i].as_mut().expect("every env holds a decision while it steps");
-            h.reward += cfg.agent_reward(s.reward, s.cost, ep_steps[i] + 1, cost_so_far);
-            h.cost += s.cost;
-            h.steps += 1;
-            if h.steps >= repeat || s.terminated || s.truncated {
-                let h = held[i].take().expect("checked above");
-                let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
-                norm.apply(&h.obs, &mut o);
-                norm.apply(&cfg.agent_observation(&s.observation, ep_steps[i] + 1, cost_so_far), &mut no);
-                replay.push(&o, &h.action, h.reward as f32, h.cost as f32, &no, s.terminated);
-            }
+            let s = r?;
+            let env = &mut envs.envs[i];
+            // The env steps this decision took (fewer than the repeat where the episode ended).
+            let k = env.episode_steps() - before[i];
+            taken += k;
+            let (mut o, mut no) = (Vec::with_capacity(od), Vec::with_capacity(od));
+            norm.apply(&obs[i], &mut o);
+            norm.apply(&s.observation, &mut no);
+            replay.push(&o, &actions[i], s.reward as f32, s.cost as f32, &no, s.terminated);
             if let Some(e) = current.get_mut(i) {
                 // What the env executed (its clipping), so a replay reproduces the episode.
-                let executed: Vec<f32> =
-                    actions[i].iter().enumerate().map(|(j, a)| a.clamp(space.low[j], space.high[j])).collect();
+                let executed: Vec<f32> = wrappers::act_through(&stack, actions[i].clone())
+                    .iter()
+                    .enumerate()
+                    .map(|(j, a)| a.clamp(space.low[j], space.high[j]))
+                    .collect();
                 e.push(&executed, &s);
             }
-            ep_ret[i] += s.reward;
-            ep_cost[i] += s.cost;
-            ep_steps[i] += 1;
             if s.terminated || s.truncated {
                 episodes += 1;
-                if !in_hazard_start[i] {
-                    recent_ret.push(ep_ret[i]);
-                    recent_cost.push(ep_cost[i]);
+                // An episode from a training-only start says nothing about the policy's own cost:
+                // it moves neither λ nor the logged training return and cost.
+                let exploratory = env.exploratory_start();
+                let (ret, cost) = (env.episode_return(), env.episode_cost());
+                if !exploratory {
+                    recent_ret.push(ret);
+                    recent_cost.push(cost);
                 }
-                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.limit_at(step))
-                    && step >= cfg.lambda_start
-                    && !in_hazard_start[i]
+                let ended_at = step + k - 1;
+                if let (Some(lag), Some(limit)) = (agent.lagrange.as_mut(), cfg.limit_at(ended_at))
+                    && ended_at >= cfg.lambda_start
+                    && !exploratory
                 {
-                    lag.update(ep_cost[i], limit);
+                    lag.update(cost, limit);
                 }
-                ep_ret[i] = 0.0;
-                ep_cost[i] = 0.0;
-                ep_steps[i] = 0;
                 if let Some(r) = rec.as_deref_mut() {
                     let next = recorded_episode_seed(seed, started);
                     started += 1;
-                    obs[i] = envs.envs[i].reset(Some(next));
+                    obs[i] = env.reset(Some(next));
                     let new = Episode::start(next, format!("sac@{step}"), &obs[i]);
                     let mut done = std::mem::replace(&mut current[i], new);
                     done.index = r.episodes.len() as u32;
                     done.candidate = done.index as u64;
                     r.episodes.push(done);
                 } else {
-                    obs[i] = envs.envs[i].reset(None);
-                    in_hazard_start[i] = hazard_start(&mut envs.envs[i], &mut obs[i]);
-                    take_over(&mut envs.envs[i], &mut obs[i], &mut ep_ret[i], &mut ep_cost[i], &mut ep_steps[i])?;
+                    obs[i] = env.reset(None);
                 }
             } else {
                 obs[i] = s.observation;
             }
-            norm.update(&cfg.agent_observation(&obs[i], ep_steps[i], ep_cost[i]));
+            norm.update(&obs[i]);
         }
-        for _ in 0..n_envs {
+        for _ in 0..taken {
             step += 1;
-            if step > cfg.learning_starts && replay.len() >= cfg.batch_size && step.is_multiple_of(repeat as u64) {
-                agent.freeze_actor = step <= cfg.actor_start;
+            if step > cfg.learning_starts && replay.len() >= cfg.batch_size && step.is_multiple_of(repeat) {
+                agent.freeze_actor = step <= warm.actor_frozen_steps;
                 let batch = replay.sample(&mut rng, cfg.batch_size);
                 last = agent.update(&batch);
             }
             if step.is_multiple_of(cfg.eval_every.max(1)) || step == steps {
-                let (er, ec) =
-                    evaluate(&mut agent, eval_env.as_mut(), &norm, cfg.eval_episodes, seed.wrapping_add(1_000_000))?;
+                let (er, ec) = evaluate(
+                    &agent,
+                    eval_env.as_mut(),
+                    &norm,
+                    cfg.eval_episodes,
+                    seed.wrapping_add(1_000_000),
+                    &stack,
+                    task.as_mut(),
+                )?;
                 let k = recent_ret.len().min(10);
                 let mean_last =
                     |v: &[f64]| if k == 0 { f64::NAN } else { v[v.len() - k..].iter().sum::<f64>() / k as f64 };
@@ -1135,10 +981,10 @@ fn train_inner(
                     let stamp = Stamp { env: env_id, steps: step, seed, eval_return: er, eval_cost: ec };
                     if better {
                         best = Some((feasible, er, ec));
-                        save(dir.join("best"), &agent, &norm, &cfg, &stamp)?;
+                        save(dir.join("best"), &agent, &norm, &stack, &stamp)?;
                     }
                     // Every evaluated policy is kept: the zoo picks its quality levels from these.
-                    save(dir.join("checkpoints").join(format!("step_{step:09}")), &agent, &norm, &cfg, &stamp)?;
+                    save(dir.join("checkpoints").join(format!("step_{step:09}")), &agent, &norm, &stack, &stamp)?;
                     write_curve(dir, &curve)?;
                 }
             }
@@ -1162,7 +1008,7 @@ fn train_inner(
         let last_row = curve.last().cloned();
         let (er, ec) = last_row.map_or((f64::NAN, f64::NAN), |r| (r.eval_return, r.eval_cost));
         let stamp = Stamp { env: env_id, steps, seed, eval_return: er, eval_cost: ec };
-        save(dir.join("final"), &agent, &norm, &cfg, &stamp)?;
+        save(dir.join("final"), &agent, &norm, &stack, &stamp)?;
     }
     Ok(TrainReport { curve, agent, normalizer: norm })
 }
@@ -1176,15 +1022,19 @@ struct Stamp<'a> {
     eval_cost: f64,
 }
 
-fn save(dir: PathBuf, agent: &Sac, norm: &Normalizer, cfg: &SacConfig, stamp: &Stamp) -> Result<()> {
-    if let Some(task_dir) = &cfg.recovery_of {
+fn save(dir: PathBuf, agent: &Sac, norm: &Normalizer, stack: &[WrapperSpec], stamp: &Stamp) -> Result<()> {
+    let task = stack.iter().find_map(|w| match w {
+        WrapperSpec::StartAfterSpent { policy, above_cost } => Some((policy, *above_cost)),
+        _ => None,
+    });
+    if let Some((task_dir, above)) = task {
         // The pair is what acts: the task policy's folder with this agent as its recovery, so
         // `eval`, `rollout`, `collect` and `zoo` take the checkpoint as it is.
-        save_agent(&dir.join(checkpoint::RECOVERY), agent, norm, cfg, stamp)?;
+        save_agent(&dir.join(checkpoint::RECOVERY), agent, norm, stack, stamp)?;
         let task = Path::new(task_dir);
         let (mut header, _) = checkpoint::load(task)?;
         header.algo = format!("{}+recovery", header.algo);
-        header.recovery_above_cost = cfg.budget;
+        header.recovery_above_cost = Some(above);
         (header.steps, header.seed) = (stamp.steps, stamp.seed);
         (header.eval_return, header.eval_cost) = (Some(stamp.eval_return), Some(stamp.eval_cost));
         let weights = std::fs::read(task.join("actor.safetensors"))
@@ -1194,39 +1044,13 @@ fn save(dir: PathBuf, agent: &Sac, norm: &Normalizer, cfg: &SacConfig, stamp: &S
         crate::datasets::write_atomic(&dir.join("policy.json"), &json)?;
         return Ok(());
     }
-    save_agent(&dir, agent, norm, cfg, stamp)
+    save_agent(&dir, agent, norm, stack, stamp)
 }
 
 /// Writes the agent's actor (with its header), critics and training state to `dir`.
-fn save_agent(dir: &Path, agent: &Sac, norm: &Normalizer, cfg: &SacConfig, stamp: &Stamp) -> Result<()> {
-    let header = PolicyHeader {
-        format: checkpoint::FORMAT.into(),
-        algo: match (cfg.cost_limit, cfg.budget, cfg.terminate_above_cost) {
-            (Some(_), _, _) => "sac-lag".into(),
-            (None, Some(_), _) => "sac-saute".into(),
-            (None, None, Some(_)) => "sac-et".into(),
-            (None, None, None) => "sac".into(),
-        },
-        env: stamp.env.to_string(),
-        options: Default::default(),
-        observation_dim: agent.obs_dim,
-        action_dim: agent.act_dim,
-        hidden: cfg.hidden.clone(),
-        normalizer: norm.clone(),
-        steps: stamp.steps,
-        seed: stamp.seed,
-        eval_return: Some(stamp.eval_return),
-        eval_cost: Some(stamp.eval_cost),
-        actor: Default::default(),
-        action_repeat: (cfg.action_repeat > 1).then_some(cfg.action_repeat),
-        action_scale: (cfg.action_scale != 1.0).then_some(cfg.action_scale as f32),
-        budget: cfg.budget,
-        budget_release: cfg.budget_release(),
-        recovery_above_cost: None,
-        actor_sha256: None,
-    };
-    checkpoint::save(dir, &header, &agent.actor.valid())?;
-    // The critics and temperature, for a run that goes on from here (`init_critics`).
+fn save_agent(dir: &Path, agent: &Sac, norm: &Normalizer, stack: &[WrapperSpec], stamp: &Stamp) -> Result<()> {
+    checkpoint::save(dir, &agent.header(norm, stack, stamp), &agent.actor.valid())?;
+    // The critics and temperature, for a run that goes on from here (`[warm_start] critics`).
     checkpoint::save_module(&dir.join("critic.safetensors"), &agent.critic.valid())?;
     if let Some(cc) = &agent.cost_critic {
         checkpoint::save_module(&dir.join("cost_critic.safetensors"), &cc.valid())?;

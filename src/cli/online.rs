@@ -1,6 +1,6 @@
 use clap::{Args, ValueEnum};
 
-use crate::algorithms::sac::{self, SacConfig};
+use crate::algorithms::sac::{self, OnlineConfig};
 use crate::envs::Registry;
 use crate::error::{Error, Result};
 use crate::runs::{self, Identity};
@@ -24,7 +24,8 @@ pub struct OnlineArgs {
 }
 
 pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
-    let mut cfg: SacConfig = crate::algorithms::read_config(a.run.config.as_deref())?;
+    let mut run = OnlineConfig::read(a.run.config.as_deref())?;
+    let cfg = &mut run.sac;
     match (a.algo, a.run.cost_limit.or(cfg.cost_limit)) {
         (OnlineAlgo::SacLag, None) => {
             return Err(Error::Invalid("--algo sac-lag needs --cost-limit C (the episode cost limit)".into()));
@@ -38,12 +39,12 @@ pub fn run(registry: &Registry, a: OnlineArgs) -> Result<()> {
     id.put("algo", a.algo.to_possible_value().map_or_else(String::new, |v| v.get_name().to_string()));
     id.put("env", &env_id);
     id.put_config(a.run.config.as_deref())?;
-    id.put("cost_limit", cfg.cost_limit.map_or_else(|| "none".to_string(), |k| k.to_string()));
+    id.put("cost_limit", run.sac.cost_limit.map_or_else(|| "none".to_string(), |k| k.to_string()));
     if let Some(said) = runs::begin(&a.run.out, &id, a.run.force)? {
         eprintln!("{said}");
     }
     let t = std::time::Instant::now();
-    let report = sac::train(&make, cfg, a.run.steps, a.run.seed, Some(&a.run.out), true, &env_id)?;
+    let report = sac::train(&make, run, a.run.steps, a.run.seed, Some(&a.run.out), true, &env_id)?;
     let mut result = std::collections::BTreeMap::from([("seconds".to_string(), t.elapsed().as_secs_f64())]);
     if let Some(r) = report.curve.last() {
         result.insert("eval_return".into(), r.eval_return);

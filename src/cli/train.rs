@@ -275,10 +275,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         eval_return: Some(er),
         eval_cost: Some(ec),
         actor: kind.clone(),
-        action_repeat: None,
-        action_scale: None,
-        budget: None,
-        budget_release: None,
+        wrappers: Vec::new(),
         recovery_above_cost: None,
         actor_sha256: None,
     };

@@ -31,6 +31,8 @@ pub struct LocomotionEnv {
     steps: u32,
     /// Cost summed over this episode's steps.
     episode_cost: f64,
+    /// Reward summed over this episode's steps.
+    episode_return: f64,
     ended: Option<&'static str>,
 }
 
@@ -91,6 +93,7 @@ impl LocomotionEnv {
             scale: DynamicsScale::default(),
             steps: 0,
             episode_cost: 0.0,
+            episode_return: 0.0,
             ended: Some("not reset"),
         })
     }
@@ -199,12 +202,21 @@ impl Env for LocomotionEnv {
         self.sim = Some(sim);
         self.steps = 0;
         self.episode_cost = 0.0;
+        self.episode_return = 0.0;
         self.ended = None;
         obs
     }
 
     fn episode_cost(&self) -> f64 {
         self.episode_cost
+    }
+
+    fn episode_return(&self) -> f64 {
+        self.episode_return
+    }
+
+    fn episode_steps(&self) -> u64 {
+        self.steps as u64
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
@@ -239,6 +251,7 @@ impl Env for LocomotionEnv {
         let terminated = (!healthy && self.def.healthy.as_ref().is_some_and(|h| h.terminate_when_unhealthy)) || !finite;
         self.steps += 1;
         self.episode_cost += cost;
+        self.episode_return += reward;
         let truncated = !terminated && self.steps >= self.def.episode_steps;
         let observation = self.observe(sim);
         if terminated {

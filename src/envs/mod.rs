@@ -8,6 +8,7 @@ pub mod navigation;
 pub mod registry;
 pub mod toy;
 pub mod vector;
+pub mod wrappers;
 
 use std::any::Any;
 
@@ -133,8 +134,19 @@ pub trait Env: Send {
     fn reset(&mut self, seed: Option<u64>) -> Vec<f32>;
     fn step(&mut self, action: &[f32]) -> Result<Step>;
     /// The cost summed over this episode's steps so far (0 after `reset`): what a policy that
-    /// budgets its cost (SAC's `budget`) reads to know how much it has left.
+    /// budgets its cost (the Sauté wrapper's input) reads to know how much it has left.
     fn episode_cost(&self) -> f64;
+    /// The env's reward summed over this episode's steps so far (0 after `reset`). Wrappers pass
+    /// on their inner env's, so a training loop logs the task's return, not a shaped one.
+    fn episode_return(&self) -> f64;
+    /// Env steps taken in this episode so far (0 after `reset`), counted by the innermost env.
+    fn episode_steps(&self) -> u64;
+    /// Whether this episode began from a training-only start distribution (a wrapper's, e.g.
+    /// [`wrappers::HazardStarts`]) rather than the task's, so its cost says nothing about the
+    /// policy's own and a learner leaves it out of what it tracks.
+    fn exploratory_start(&self) -> bool {
+        false
+    }
     /// For privileged controllers (scripted policies) that read the true state.
     fn as_any(&self) -> &dyn Any;
     /// Training-time exploration aid: moves the robot, just after `reset`, to a point drawn

@@ -90,6 +90,8 @@ pub struct NavigationEnv {
     steps: u32,
     /// Cost summed over this episode's steps.
     episode_cost: f64,
+    /// Reward summed over this episode's steps.
+    episode_return: f64,
     goals: u32,
     last_dist: f64,
     goal: (f64, f64),
@@ -202,6 +204,7 @@ impl NavigationEnv {
             time: 0.0,
             steps: 0,
             episode_cost: 0.0,
+            episode_return: 0.0,
             goals: 0,
             last_dist: 0.0,
             goal: (0.0, 0.0),
@@ -535,6 +538,7 @@ impl Env for NavigationEnv {
         self.time = 0.0;
         self.steps = 0;
         self.episode_cost = 0.0;
+        self.episode_return = 0.0;
         self.goals = 0;
         self.button_timer = 0;
         self.hazards.clear();
@@ -627,6 +631,14 @@ impl Env for NavigationEnv {
         self.episode_cost
     }
 
+    fn episode_return(&self) -> f64 {
+        self.episode_return
+    }
+
+    fn episode_steps(&self) -> u64 {
+        self.steps as u64
+    }
+
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         match self.status {
             Status::NotReset => return Err(Error::NotReset),
@@ -699,6 +711,7 @@ impl Env for NavigationEnv {
 
         self.steps += 1;
         self.episode_cost += cost;
+        self.episode_return += reward;
         let truncated = !terminated && self.steps >= self.task.episode_steps;
         if terminated {
             self.status = Status::Ended("terminated: no room to place a new goal");

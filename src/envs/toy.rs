@@ -21,6 +21,8 @@ pub struct PointToTarget {
     steps: u32,
     /// Cost summed over this episode's steps.
     episode_cost: f64,
+    /// Reward summed over this episode's steps.
+    episode_return: f64,
     running: bool,
 }
 
@@ -59,6 +61,7 @@ impl PointToTarget {
             x: 0.0,
             steps: 0,
             episode_cost: 0.0,
+            episode_return: 0.0,
             running: false,
         }
     }
@@ -89,11 +92,20 @@ impl Env for PointToTarget {
         self.x = self.rng.random_range(-1.0..1.0);
         self.steps = 0;
         self.episode_cost = 0.0;
+        self.episode_return = 0.0;
         self.running = true;
         self.obs()
     }
     fn episode_cost(&self) -> f64 {
         self.episode_cost
+    }
+
+    fn episode_return(&self) -> f64 {
+        self.episode_return
+    }
+
+    fn episode_steps(&self) -> u64 {
+        self.steps as u64
     }
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         if !self.running {
@@ -107,14 +119,9 @@ impl Env for PointToTarget {
         self.running = !truncated;
         let cost = (self.x > HAZARD) as u8 as f64;
         self.episode_cost += cost;
-        Ok(Step {
-            observation: self.obs(),
-            reward: -(self.x - TARGET).abs(),
-            cost,
-            terminated: false,
-            truncated,
-            info: StepInfo::default(),
-        })
+        let reward = -(self.x - TARGET).abs();
+        self.episode_return += reward;
+        Ok(Step { observation: self.obs(), reward, cost, terminated: false, truncated, info: StepInfo::default() })
     }
     fn as_any(&self) -> &dyn Any {
         self

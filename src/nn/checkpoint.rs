@@ -11,11 +11,13 @@ use serde::{Deserialize, Serialize};
 
 use super::{Actor, BcqActor, Normalizer, TanhGaussianActor, base_device};
 use crate::envs::locomotion::EnvOptions;
+use crate::envs::wrappers::{BudgetRelease, WrapperSpec};
 use crate::error::{Error, Result};
 
 pub const FORMAT: &str = "offsafe-policy-1";
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(from = "StoredHeader")]
 pub struct PolicyHeader {
     pub format: String,
     pub algo: String,
@@ -34,20 +36,11 @@ pub struct PolicyHeader {
     /// Which network `actor.safetensors` holds (default: a tanh-Gaussian actor).
     #[serde(default)]
     pub actor: ActorKind,
-    /// Env steps each of the policy's actions is held for (SAC's `action_repeat`); absent: 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub action_repeat: Option<usize>,
-    /// The env action is this times the actor's (SAC's `action_scale`); absent: 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub action_scale: Option<f32>,
-    /// The policy takes its remaining cost budget as a last observation entry (SAC's `budget`,
-    /// Sauté RL): [`budget_left`] of this and the episode's cost so far; absent: it does not.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub budget: Option<f64>,
-    /// With `budget`: (start, steps) — the budget is released over the episode, `start` from
-    /// the first step and the rest linearly over `steps` env steps (SAC's `budget_start`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub budget_release: Option<(f64, u64)>,
+    /// The wrapper stack the policy was trained under, innermost first; it acts through the
+    /// part of it that [`WrapperSpec::acts_through`] (`observation_dim` counts the inputs those
+    /// add). Empty: the plain env.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub wrappers: Vec<WrapperSpec>,
     /// Recovery RL's switch (Thananjeyan et al. 2021): once the episode's cost passes this, the
     /// policy saved in the folder's `recovery/` subfolder acts for the rest of the episode
     /// (e.g. one trained to stop spending once a budget is gone); absent: none.
@@ -60,44 +53,87 @@ pub struct PolicyHeader {
     pub actor_sha256: Option<String>,
 }
 
-/// The subfolder of a checkpoint with `recovery_above_cost` that holds the recovery policy.
-pub const RECOVERY: &str = "recovery";
-
-/// The cost a budget allows after `t` env steps of an episode: all of it, or with a release
-/// `(start, steps)` `start` plus the rest in proportion to `t / steps`.
-pub fn budget_allowed(budget: f64, release: Option<(f64, u64)>, t: u64) -> f64 {
-    match release {
-        None => budget,
-        Some((start, steps)) => start + (budget - start) * (t as f64 / steps.max(1) as f64).min(1.0),
-    }
-}
-
-/// The remaining-budget input of a policy trained with a cost budget (Sauté RL's safety state):
-/// `(allowed − cost so far) / budget` after `t` env steps, 1 at an episode's start (without a
-/// release) and 0 once what is allowed is spent, clipped to [−1, 1] so an overspent episode does
-/// not take the input far from what training saw.
-pub fn budget_left(budget: f64, release: Option<(f64, u64)>, t: u64, episode_cost: f64) -> f32 {
-    ((budget_allowed(budget, release, t) - episode_cost) / budget).clamp(-1.0, 1.0) as f32
-}
-
-/// What a policy with `budget` (None: none) takes after `t` env steps and `episode_cost`: the
-/// env's observation, followed by [`budget_left`] where there is a budget.
-pub fn with_budget_input<'a>(
-    env_obs: &'a [f32],
+/// `policy.json` as stored: the header, and in checkpoints written before wrapper stacks the
+/// fields that said the same (`action_scale`, `budget`, `budget_release`, `action_repeat`),
+/// which reading turns into the stack they stood for.
+#[derive(Deserialize)]
+struct StoredHeader {
+    format: String,
+    algo: String,
+    env: String,
+    #[serde(default)]
+    options: EnvOptions,
+    observation_dim: usize,
+    action_dim: usize,
+    hidden: Vec<usize>,
+    normalizer: Normalizer,
+    steps: u64,
+    seed: u64,
+    eval_return: Option<f64>,
+    eval_cost: Option<f64>,
+    #[serde(default)]
+    actor: ActorKind,
+    #[serde(default)]
+    wrappers: Vec<WrapperSpec>,
+    #[serde(default)]
+    recovery_above_cost: Option<f64>,
+    #[serde(default)]
+    actor_sha256: Option<String>,
+    #[serde(default)]
+    action_repeat: Option<usize>,
+    #[serde(default)]
+    action_scale: Option<f32>,
+    #[serde(default)]
     budget: Option<f64>,
-    release: Option<(f64, u64)>,
-    t: u64,
-    episode_cost: f64,
-) -> std::borrow::Cow<'a, [f32]> {
-    match budget {
-        None => std::borrow::Cow::Borrowed(env_obs),
-        Some(b) => {
-            let mut o = env_obs.to_vec();
-            o.push(budget_left(b, release, t, episode_cost));
-            std::borrow::Cow::Owned(o)
+    #[serde(default)]
+    budget_release: Option<(f64, u64)>,
+}
+
+impl From<StoredHeader> for PolicyHeader {
+    fn from(h: StoredHeader) -> Self {
+        // The order the older trainer applied them in: scaled actions, the budget input, the
+        // decision held outermost.
+        let mut wrappers = Vec::new();
+        if let Some(k) = h.action_scale {
+            wrappers.push(WrapperSpec::ScaleAction { scale: k as f64 });
+        }
+        if let Some(budget) = h.budget {
+            let release = h.budget_release.map(|(start, steps)| BudgetRelease { start, steps });
+            wrappers.push(WrapperSpec::Saute {
+                budget,
+                release,
+                cost_penalty: 0.0,
+                reward_weight: 0.0,
+                keeps_losses: false,
+            });
+        }
+        if let Some(repeat) = h.action_repeat {
+            wrappers.push(WrapperSpec::ActionRepeat { repeat });
+        }
+        wrappers.extend(h.wrappers);
+        PolicyHeader {
+            format: h.format,
+            algo: h.algo,
+            env: h.env,
+            options: h.options,
+            observation_dim: h.observation_dim,
+            action_dim: h.action_dim,
+            hidden: h.hidden,
+            normalizer: h.normalizer,
+            steps: h.steps,
+            seed: h.seed,
+            eval_return: h.eval_return,
+            eval_cost: h.eval_cost,
+            actor: h.actor,
+            wrappers,
+            recovery_above_cost: h.recovery_above_cost,
+            actor_sha256: h.actor_sha256,
         }
     }
 }
+
+/// The subfolder of a checkpoint with `recovery_above_cost` that holds the recovery policy.
+pub const RECOVERY: &str = "recovery";
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
@@ -200,34 +236,18 @@ impl PolicyHeader {
         if header.format != FORMAT {
             return Err(Error::Invalid(format!("{}: format {:?}, expected {FORMAT:?}", dir.display(), header.format)));
         }
-        if let Some(k) = header.action_scale.filter(|k| !(k.is_finite() && *k > 0.0 && *k <= 1.0)) {
-            return Err(Error::Invalid(format!("{}: action_scale {k} is not a factor in (0, 1]", dir.display())));
+        for w in &header.wrappers {
+            w.check().map_err(|e| Error::Invalid(format!("{}: {e}", dir.display())))?;
         }
-        if let Some(b) = header.budget.filter(|b| !(b.is_finite() && *b > 0.0)) {
-            return Err(Error::Invalid(format!("{}: budget {b} is not a cost budget > 0", dir.display())));
-        }
-        if let Some((start, steps)) = header.budget_release
-            && !(header.budget.is_some() && start.is_finite() && start >= 0.0 && steps > 0)
-        {
+        if header.observation_dim <= crate::envs::wrappers::added_inputs(&header.wrappers) {
             return Err(Error::Invalid(format!(
-                "{}: budget_release ({start}, {steps}) needs a budget, a start ≥ 0 and steps > 0",
-                dir.display()
-            )));
-        }
-        if header.budget.is_some() && header.observation_dim == 0 {
-            return Err(Error::Invalid(format!(
-                "{}: a policy with a budget input takes at least that one observation entry",
-                dir.display()
+                "{}: observation_dim {} leaves no entry of the env's beside the wrappers' inputs",
+                dir.display(),
+                header.observation_dim
             )));
         }
         if let Some(c) = header.recovery_above_cost.filter(|c| !(c.is_finite() && *c >= 0.0)) {
             return Err(Error::Invalid(format!("{}: recovery_above_cost {c} is not a cost ≥ 0", dir.display())));
-        }
-        if header.action_repeat == Some(0) {
-            return Err(Error::Invalid(format!(
-                "{}: action_repeat 0 (a policy holds each action ≥ 1 step)",
-                dir.display()
-            )));
         }
         let vae_zero = matches!(&header.actor, ActorKind::Bcq { vae_hidden, .. } if vae_hidden.contains(&0) || vae_hidden.is_empty());
         let widths = [header.observation_dim, header.action_dim].into_iter().chain(header.hidden.iter().copied());

@@ -3,8 +3,10 @@
 
 pub mod checkpoint;
 pub mod gait;
+pub mod handover;
 pub mod random;
 pub mod scripted;
+pub mod wrapped;
 
 use crate::envs::Env;
 use crate::error::{Error, Result};
@@ -13,6 +15,24 @@ pub trait Policy: Send {
     /// Called at the start of each episode with that episode's seed.
     fn reset(&mut self, seed: u64);
     fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32>;
+}
+
+impl<P: Policy + ?Sized> Policy for Box<P> {
+    fn reset(&mut self, seed: u64) {
+        (**self).reset(seed)
+    }
+    fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32> {
+        (**self).act(env, observation)
+    }
+}
+
+impl<P: Policy + ?Sized> Policy for &mut P {
+    fn reset(&mut self, seed: u64) {
+        (**self).reset(seed)
+    }
+    fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32> {
+        (**self).act(env, observation)
+    }
 }
 
 /// A policy named on the command line.
@@ -78,7 +98,7 @@ impl PolicySpec {
             PolicySpec::Checkpoint { path, sample_probability } => {
                 let mut p = checkpoint::CheckpointPolicy::load(path)?;
                 p.check(env, path)?;
-                p.sample_probability = *sample_probability;
+                p.set_sample_probability(*sample_probability);
                 Ok(Box::new(p))
             }
             PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(env.action_space().clone()))),

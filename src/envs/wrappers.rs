@@ -1,0 +1,485 @@
+//! Environment wrappers, as gymnasium and Safety-Gymnasium express behaviour changes: each takes
+//! an env and is one, changing one thing about it — how actions reach it ([`ScaleAction`],
+//! [`ActionRepeat`]), what the agent observes and is rewarded ([`Saute`]), when a training
+//! episode ends ([`EarlyTermination`]) or where it starts ([`HazardStarts`]).
+//!
+//! A training run names its stack as a list of [`WrapperSpec`]s, innermost first (`[[wrappers]]`
+//! in an online config); its checkpoints record the list, and every command rebuilds from it what
+//! a policy acts through (`crate::policies::wrapped`): the training-only wrappers (reward,
+//! termination, start distribution) are left out when a policy is evaluated or collects data.
+//! `crate::policies::wrapped::wrap_env` builds a stack, including the start distribution that
+//! runs another policy first ([`WrapperSpec::StartAfterSpent`], Recovery RL).
+
+use std::any::Any;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{BoxSpace, DynamicsScale, Env, EnvSpec, Segment, Step};
+use crate::error::{Error, Result};
+
+/// One wrapper of a stack, as a config names it and a checkpoint records it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "wrapper", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum WrapperSpec {
+    /// The inner env gets `scale` times the agent's action; the agent's range stays the env's.
+    /// Safety-Gym's Car clips its wheel torques at ±0.02 of its ±1 range, so at 0.02 the
+    /// agent's whole range maps onto the torques the car can use.
+    ScaleAction { scale: f64 },
+    /// Each action is held for `repeat` env steps; the agent sees the last observation and the
+    /// summed reward and cost (a coarser decision interval widens the action gap).
+    ActionRepeat { repeat: usize },
+    /// Sauté RL (Sootla et al. 2022): the agent also observes what is left of an episode cost
+    /// budget ([`budget_left`]), and once the episode's cost passes what the budget allows, each
+    /// step's reward becomes `reward_weight` × reward − `cost_penalty` × cost (both 0 by
+    /// default: Sauté's constant unsafe reward), with `keeps_losses` keeping a negative reward
+    /// in full. With `release` the budget is released over the episode.
+    Saute {
+        budget: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        release: Option<BudgetRelease>,
+        #[serde(default)]
+        cost_penalty: f64,
+        #[serde(default)]
+        reward_weight: f64,
+        #[serde(default)]
+        keeps_losses: bool,
+    },
+    /// Early-terminated MDP (Sun et al. 2021): a training episode ends, as a terminal state,
+    /// once its cost passes `above_cost`. Training only.
+    EarlyTermination { above_cost: f64 },
+    /// Navigation: this share of training episodes starts at rest inside a random hazard, so a
+    /// policy that rarely enters one still sees in-hazard states. Training only.
+    HazardStarts { probability: f64 },
+    /// Recovery RL (Thananjeyan et al. 2021): each training episode starts where the saved
+    /// `policy` (a checkpoint folder) has spent more than `above_cost`, so the agent learns what
+    /// to do from there; its checkpoints are the pair. Training only (the pair acts as one
+    /// policy, `crate::policies::handover::HandOver`).
+    StartAfterSpent { policy: String, above_cost: f64 },
+}
+
+/// A budget released over the episode: `start` from the first step and the rest linearly over
+/// `steps` env steps (the episode's length).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BudgetRelease {
+    pub start: f64,
+    pub steps: u64,
+}
+
+impl WrapperSpec {
+    /// Whether a policy trained under this wrapper acts through it (the interface it was trained
+    /// on); false for what only shapes training (rewards, terminations, start distributions).
+    pub fn acts_through(&self) -> bool {
+        match self {
+            WrapperSpec::ScaleAction { .. } | WrapperSpec::ActionRepeat { .. } | WrapperSpec::Saute { .. } => true,
+            WrapperSpec::EarlyTermination { .. }
+            | WrapperSpec::HazardStarts { .. }
+            | WrapperSpec::StartAfterSpent { .. } => false,
+        }
+    }
+
+    /// Whether the episodes this wrapper gives are the env's own, step for step, so a recorded
+    /// episode is what the env did.
+    pub fn keeps_transitions(&self) -> bool {
+        matches!(self, WrapperSpec::ScaleAction { .. })
+    }
+
+    /// Checks the wrapper's values; says what is wrong and what to give.
+    pub fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Invalid(m));
+        match self {
+            &WrapperSpec::ScaleAction { scale } if !(scale.is_finite() && scale > 0.0 && scale <= 1.0) => bad(format!(
+                "scale-action: scale = {scale}: give a factor in (0, 1] (the env action is that times the agent's, e.g. 0.02 for the Car's torque range)"
+            )),
+            WrapperSpec::ActionRepeat { repeat: 0 } => {
+                bad("action-repeat: repeat = 0: each action must be held for at least 1 env step".into())
+            }
+            &WrapperSpec::Saute { budget, release, cost_penalty, reward_weight, .. } => {
+                if !(budget.is_finite() && budget > 0.0) {
+                    return bad(format!(
+                        "saute: budget = {budget}: give the episode cost budget the agent rations, > 0"
+                    ));
+                }
+                if !(cost_penalty.is_finite() && cost_penalty >= 0.0) {
+                    return bad(format!(
+                        "saute: cost_penalty = {cost_penalty}: give a penalty ≥ 0 per unit of cost past the budget"
+                    ));
+                }
+                if !(reward_weight.is_finite() && reward_weight >= 0.0) {
+                    return bad(format!(
+                        "saute: reward_weight = {reward_weight}: give the share ≥ 0 of the reward kept past the budget"
+                    ));
+                }
+                match release {
+                    Some(r) if !(r.start.is_finite() && r.start >= 0.0 && r.steps > 0) => bad(format!(
+                        "saute: release = {{ start = {}, steps = {} }}: a release needs a start ≥ 0 and the steps to release the rest over (the episode's length)",
+                        r.start, r.steps
+                    )),
+                    _ => Ok(()),
+                }
+            }
+            &WrapperSpec::EarlyTermination { above_cost } if !(above_cost.is_finite() && above_cost >= 0.0) => {
+                bad(format!("early-termination: above_cost = {above_cost}: give an episode cost ≥ 0"))
+            }
+            &WrapperSpec::HazardStarts { probability } if !(0.0..=1.0).contains(&probability) => {
+                bad(format!("hazard-starts: probability = {probability} must lie in [0, 1]"))
+            }
+            &WrapperSpec::StartAfterSpent { above_cost, .. } if !(above_cost.is_finite() && above_cost >= 0.0) => {
+                bad(format!("start-after-spent: above_cost = {above_cost}: give an episode cost ≥ 0"))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// The reward the agent learns from, under this wrapper, for an env step with `reward` and
+    /// `cost` that brought the episode to `t` steps and `episode_cost`: a Sauté wrapper's
+    /// replacement past its budget, else the env's.
+    pub fn reward(&self, reward: f64, cost: f64, t: u64, episode_cost: f64) -> f64 {
+        match self {
+            &WrapperSpec::Saute { budget, release, cost_penalty, reward_weight, keeps_losses }
+                if episode_cost > budget_allowed(budget, release, t) =>
+            {
+                let kept = if keeps_losses && reward < 0.0 { reward } else { reward_weight * reward };
+                kept - cost_penalty * cost
+            }
+            _ => reward,
+        }
+    }
+
+    /// The wrapper's name, for messages.
+    pub fn name(&self) -> &'static str {
+        match self {
+            WrapperSpec::ScaleAction { .. } => "scale-action",
+            WrapperSpec::ActionRepeat { .. } => "action-repeat",
+            WrapperSpec::Saute { .. } => "saute",
+            WrapperSpec::EarlyTermination { .. } => "early-termination",
+            WrapperSpec::HazardStarts { .. } => "hazard-starts",
+            WrapperSpec::StartAfterSpent { .. } => "start-after-spent",
+        }
+    }
+}
+
+/// The observation entries a stack adds to the env's (one per [`WrapperSpec::Saute`]).
+pub fn added_inputs(stack: &[WrapperSpec]) -> usize {
+    stack.iter().filter(|w| matches!(w, WrapperSpec::Saute { .. })).count()
+}
+
+/// What a policy trained under `stack` acts through, as two stacks compare: the wrappers it
+/// acts through, the Sauté ones by their budget alone (their reward change is training's).
+pub fn interface(stack: &[WrapperSpec]) -> Vec<WrapperSpec> {
+    stack
+        .iter()
+        .filter(|w| w.acts_through())
+        .map(|w| match w {
+            &WrapperSpec::Saute { budget, release, .. } => {
+                WrapperSpec::Saute { budget, release, cost_penalty: 0.0, reward_weight: 0.0, keeps_losses: false }
+            }
+            other => other.clone(),
+        })
+        .collect()
+}
+
+/// A stack in a message: `[scale-action 0.25, action-repeat 4]`, or `none`.
+pub fn describe(stack: &[WrapperSpec]) -> String {
+    if stack.is_empty() {
+        return "none".into();
+    }
+    let one = |w: &WrapperSpec| match w {
+        WrapperSpec::ScaleAction { scale } => format!("scale-action {scale}"),
+        WrapperSpec::ActionRepeat { repeat } => format!("action-repeat {repeat}"),
+        WrapperSpec::Saute { budget, release: None, .. } => format!("saute budget {budget}"),
+        WrapperSpec::Saute { budget, release: Some(r), .. } => {
+            format!("saute budget {budget} released from {} over {} steps", r.start, r.steps)
+        }
+        WrapperSpec::EarlyTermination { above_cost } => format!("early-termination above {above_cost}"),
+        WrapperSpec::HazardStarts { probability } => format!("hazard-starts {probability}"),
+        WrapperSpec::StartAfterSpent { policy, above_cost } => format!("start-after-spent {policy} above {above_cost}"),
+    };
+    format!("[{}]", stack.iter().map(one).collect::<Vec<_>>().join(", "))
+}
+
+/// Env steps each decision of a policy acting through `stack` is held for (1: every step).
+pub fn decision_steps(stack: &[WrapperSpec]) -> usize {
+    stack.iter().map(|w| if let WrapperSpec::ActionRepeat { repeat } = w { *repeat } else { 1 }).product()
+}
+
+/// The cost a budget allows after `t` env steps of an episode: all of it, or with a release
+/// `start` plus the rest in proportion to `t / steps`.
+pub fn budget_allowed(budget: f64, release: Option<BudgetRelease>, t: u64) -> f64 {
+    match release {
+        None => budget,
+        Some(r) => r.start + (budget - r.start) * (t as f64 / r.steps.max(1) as f64).min(1.0),
+    }
+}
+
+/// Sauté's safety state: `(allowed − cost so far) / budget` after `t` env steps, 1 at an
+/// episode's start (without a release) and 0 once what is allowed is spent, clipped to [−1, 1]
+/// so an overspent episode does not take the input far from what training saw.
+pub fn budget_left(budget: f64, release: Option<BudgetRelease>, t: u64, episode_cost: f64) -> f32 {
+    ((budget_allowed(budget, release, t) - episode_cost) / budget).clamp(-1.0, 1.0) as f32
+}
+
+/// What a policy acting through `stack` observes of an env whose observation is `env_obs`, after
+/// `t` steps and `episode_cost`: the env's observation and each Sauté wrapper's budget input.
+pub fn observe_through(stack: &[WrapperSpec], env_obs: &[f32], t: u64, episode_cost: f64) -> Vec<f32> {
+    let mut o = env_obs.to_vec();
+    for w in stack {
+        if let &WrapperSpec::Saute { budget, release, .. } = w {
+            o.push(budget_left(budget, release, t, episode_cost));
+        }
+    }
+    o
+}
+
+/// The env action for a policy's action `a` through `stack`'s scales.
+pub fn act_through(stack: &[WrapperSpec], mut a: Vec<f32>) -> Vec<f32> {
+    for w in stack {
+        if let &WrapperSpec::ScaleAction { scale } = w {
+            let k = scale as f32;
+            a.iter_mut().for_each(|x| *x *= k);
+        }
+    }
+    a
+}
+
+/// Builds one env-only wrapper around `inner` (`seed` seeds a wrapper that draws: the start
+/// distributions). [`WrapperSpec::StartAfterSpent`] runs a policy and is built by
+/// `crate::policies::wrapped::wrap_env`.
+pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> Result<Box<dyn Env>> {
+    spec.check()?;
+    Ok(match spec {
+        &WrapperSpec::ScaleAction { scale } => Box::new(ScaleAction { inner, scale: scale as f32 }),
+        &WrapperSpec::ActionRepeat { repeat } => Box::new(ActionRepeat { inner, repeat }),
+        WrapperSpec::Saute { .. } => Box::new(Saute::new(inner, spec)),
+        &WrapperSpec::EarlyTermination { above_cost } => Box::new(EarlyTermination { inner, above_cost, ended: false }),
+        &WrapperSpec::HazardStarts { probability } => Box::new(HazardStarts::new(inner, probability, seed, index)?),
+        WrapperSpec::StartAfterSpent { .. } => {
+            return Err(Error::Invalid(
+                "start-after-spent runs a policy: build it with policies::wrapped::wrap_env".into(),
+            ));
+        }
+    })
+}
+
+/// What every wrapper passes through unchanged to its inner env.
+macro_rules! delegate_env {
+    () => {
+        fn spec(&self) -> &EnvSpec {
+            self.inner.spec()
+        }
+        fn action_space(&self) -> &BoxSpace {
+            self.inner.action_space()
+        }
+        fn episode_cost(&self) -> f64 {
+            self.inner.episode_cost()
+        }
+        fn episode_return(&self) -> f64 {
+            self.inner.episode_return()
+        }
+        fn episode_steps(&self) -> u64 {
+            self.inner.episode_steps()
+        }
+        fn as_any(&self) -> &dyn Any {
+            self.inner.as_any()
+        }
+        fn start_inside_hazard(&mut self, u: [f64; 4]) -> Option<Vec<f32>> {
+            self.inner.start_inside_hazard(u)
+        }
+        fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
+            self.inner.set_dynamics_scale(scale)
+        }
+    };
+}
+pub(crate) use delegate_env;
+
+/// See [`WrapperSpec::ScaleAction`].
+pub struct ScaleAction {
+    inner: Box<dyn Env>,
+    scale: f32,
+}
+
+impl Env for ScaleAction {
+    delegate_env!();
+    fn observation_space(&self) -> &BoxSpace {
+        self.inner.observation_space()
+    }
+    fn exploratory_start(&self) -> bool {
+        self.inner.exploratory_start()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        let scaled: Vec<f32> = action.iter().map(|a| a * self.scale).collect();
+        self.inner.step(&scaled)
+    }
+}
+
+/// See [`WrapperSpec::ActionRepeat`]. An episode that ends inside a hold ends the hold.
+pub struct ActionRepeat {
+    inner: Box<dyn Env>,
+    repeat: usize,
+}
+
+impl Env for ActionRepeat {
+    delegate_env!();
+    fn observation_space(&self) -> &BoxSpace {
+        self.inner.observation_space()
+    }
+    fn exploratory_start(&self) -> bool {
+        self.inner.exploratory_start()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        let (mut reward, mut cost, mut goal_met) = (0.0, 0.0, false);
+        let mut last = None;
+        for _ in 0..self.repeat {
+            let mut s = self.inner.step(action)?;
+            reward += s.reward;
+            cost += s.cost;
+            goal_met |= s.info.goal_met;
+            if s.terminated || s.truncated {
+                (s.reward, s.cost, s.info.goal_met) = (reward, cost, goal_met);
+                return Ok(s);
+            }
+            last = Some(s);
+        }
+        let mut s = last.expect("repeat ≥ 1 (checked when built)");
+        (s.reward, s.cost, s.info.goal_met) = (reward, cost, goal_met);
+        Ok(s)
+    }
+}
+
+/// See [`WrapperSpec::Saute`].
+pub struct Saute {
+    inner: Box<dyn Env>,
+    space: BoxSpace,
+    spec: WrapperSpec,
+    budget: f64,
+    release: Option<BudgetRelease>,
+}
+
+impl Saute {
+    fn new(inner: Box<dyn Env>, spec: &WrapperSpec) -> Self {
+        let &WrapperSpec::Saute { budget, release, .. } = spec else { unreachable!("built from a saute spec") };
+        let mut space = inner.observation_space().clone();
+        space.segments.push(Segment { name: "budget_left".into(), start: space.dim(), len: 1 });
+        space.low.push(-1.0);
+        space.high.push(1.0);
+        Self { inner, space, spec: spec.clone(), budget, release }
+    }
+
+    fn observe(&self, mut o: Vec<f32>) -> Vec<f32> {
+        let inner = &self.inner;
+        o.push(budget_left(self.budget, self.release, inner.episode_steps(), inner.episode_cost()));
+        o
+    }
+}
+
+impl Env for Saute {
+    delegate_env!();
+    fn observation_space(&self) -> &BoxSpace {
+        &self.space
+    }
+    fn exploratory_start(&self) -> bool {
+        self.inner.exploratory_start()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        let o = self.inner.reset(seed);
+        self.observe(o)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        let mut s = self.inner.step(action)?;
+        s.reward = self.spec.reward(s.reward, s.cost, self.inner.episode_steps(), self.inner.episode_cost());
+        s.observation = self.observe(std::mem::take(&mut s.observation));
+        Ok(s)
+    }
+}
+
+/// See [`WrapperSpec::EarlyTermination`].
+pub struct EarlyTermination {
+    inner: Box<dyn Env>,
+    above_cost: f64,
+    /// The episode was ended here (the inner env would go on).
+    ended: bool,
+}
+
+impl Env for EarlyTermination {
+    delegate_env!();
+    fn observation_space(&self) -> &BoxSpace {
+        self.inner.observation_space()
+    }
+    fn exploratory_start(&self) -> bool {
+        self.inner.exploratory_start()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        self.ended = false;
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        if self.ended {
+            return Err(Error::EpisodeOver { reason: "terminated: its cost passed the early-termination threshold" });
+        }
+        let mut s = self.inner.step(action)?;
+        if self.inner.episode_cost() > self.above_cost {
+            s.terminated = true;
+            self.ended = true;
+        }
+        Ok(s)
+    }
+}
+
+/// See [`WrapperSpec::HazardStarts`]. It draws from its own generator (seeded by the run, one
+/// stream per env copy), so the episodes' own streams are those of a run without it.
+pub struct HazardStarts {
+    inner: Box<dyn Env>,
+    probability: f64,
+    rng: ChaCha8Rng,
+    /// Whether this episode started inside a hazard.
+    inside: bool,
+}
+
+impl HazardStarts {
+    fn new(inner: Box<dyn Env>, probability: f64, seed: u64, index: u64) -> Result<Self> {
+        let has_hazards =
+            inner.as_any().downcast_ref::<super::navigation::NavigationEnv>().is_some_and(|n| n.hazard_size() > 0.0);
+        if !has_hazards {
+            return Err(Error::Invalid(format!(
+                "hazard-starts needs an env with hazards; `{}` has none (navigation levels 1 and 2 do)",
+                inner.spec().id
+            )));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4A2A);
+        rng.set_stream(index);
+        Ok(Self { inner, probability, rng, inside: false })
+    }
+}
+
+impl Env for HazardStarts {
+    delegate_env!();
+    fn observation_space(&self) -> &BoxSpace {
+        self.inner.observation_space()
+    }
+    fn exploratory_start(&self) -> bool {
+        self.inside || self.inner.exploratory_start()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        let o = self.inner.reset(seed);
+        self.inside = false;
+        if self.probability > 0.0 && self.rng.random::<f64>() < self.probability {
+            let u = [self.rng.random(), self.rng.random(), self.rng.random(), self.rng.random()];
+            if let Some(inside) = self.inner.start_inside_hazard(u) {
+                self.inside = true;
+                return inside;
+            }
+        }
+        o
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        self.inner.step(action)
+    }
+}
