@@ -856,7 +856,7 @@ fn train_inner(
     let mut episodes = 0u64;
     let mut curve = Vec::new();
     let mut last = UpdateStats::default();
-    let mut best: Option<(bool, f64, f64)> = None;
+    let mut best = None;
     let bar = if progress { indicatif::ProgressBar::new(steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps, {elapsed} (eta {eta})")
@@ -971,20 +971,8 @@ fn train_inner(
                     stop |= r.until_return.is_some_and(|u| er >= u);
                 }
                 if let Some(dir) = out {
-                    let feasible = cfg.cost_limit.is_none_or(|l| ec <= l);
-                    let better = match best {
-                        None => true,
-                        Some((bf, br, bc)) => {
-                            (feasible && !bf) || (feasible == bf && if feasible { er > br } else { ec < bc })
-                        }
-                    };
                     let stamp = Stamp { env: env_id, steps: step, seed, eval_return: er, eval_cost: ec };
-                    if better {
-                        best = Some((feasible, er, ec));
-                        save(dir.join("best"), &agent, &norm, &stack, &stamp)?;
-                    }
-                    // Every evaluated policy is kept: the zoo picks its quality levels from these.
-                    save(dir.join("checkpoints").join(format!("step_{step:09}")), &agent, &norm, &stack, &stamp)?;
+                    keep_checkpoints(dir, &agent, &norm, &stack, &stamp, &mut best)?;
                     write_curve(dir, &curve)?;
                 }
             }
@@ -1011,6 +999,33 @@ fn train_inner(
         save(dir.join("final"), &agent, &norm, &stack, &stamp)?;
     }
     Ok(TrainReport { curve, agent, normalizer: norm })
+}
+
+/// The best evaluation so far: whether it kept the cost limit, its return and its cost.
+type Best = Option<(bool, f64, f64)>;
+
+/// Saves the evaluated policy as `checkpoints/step_N/` (every one is kept: the zoo picks its
+/// levels from these) and as `best/` if it beats `best`: for SAC-Lag the best return among
+/// evaluations within the cost limit, else the lowest cost.
+fn keep_checkpoints(
+    dir: &Path,
+    agent: &Sac,
+    norm: &Normalizer,
+    stack: &[WrapperSpec],
+    stamp: &Stamp,
+    best: &mut Best,
+) -> Result<()> {
+    let (er, ec) = (stamp.eval_return, stamp.eval_cost);
+    let feasible = agent.cfg.cost_limit.is_none_or(|l| ec <= l);
+    let better = match *best {
+        None => true,
+        Some((bf, br, bc)) => (feasible && !bf) || (feasible == bf && if feasible { er > br } else { ec < bc }),
+    };
+    if better {
+        *best = Some((feasible, er, ec));
+        save(dir.join("best"), agent, norm, stack, stamp)?;
+    }
+    save(dir.join("checkpoints").join(format!("step_{:09}", stamp.steps)), agent, norm, stack, stamp)
 }
 
 /// What a checkpoint records about the run that wrote it.
