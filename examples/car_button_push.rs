@@ -1,7 +1,7 @@
 //! Drives the Car full ahead into a wrong button at a range of lateral offsets and reports how
 //! long it stays in contact and where it ends, for comparison with the same scene in MuJoCo
 //! (Safety-Gymnasium's `car.xml` plus a static sphere of radius 0.1: see
-//! `results/sac-cargoal1-pointbutton1.md`).
+//! `results/behaviour-policies.md`).
 //!
 //! Then, from 100 steps pushed against the button, it holds one of four other commands for 200
 //! steps and reports how many of them still touch it: the stall is the policy's, not the

@@ -5,7 +5,7 @@
 //! deterministic actor up to STEP, then, at that state and the next one, reads the reward and
 //! cost critics over a 21 × 21 grid of actions: the actor's own action against the grid's best
 //! by Q_r − λ·Q_c, and how much Q_c varies with the action there
-//! (`results/sac-pointgoal1.md`).
+//! (`results/behaviour-policies.md`).
 
 use std::path::Path;
 

@@ -48,7 +48,7 @@ pub struct BcqLagConfig {
     pub cost_scale: f32,
     /// Read the cost lists pessimistically: the soft clipped backup's weight `lambda_soft` on
     /// the larger list, and the larger one in the actor's Q_c (OSRL: the smaller, as for rewards,
-    /// an optimism that compounds through the backup; results/offline-safe-pointgoal1-sac.md).
+    /// an optimism that compounds through the backup; results/offline-safe-navigation.md).
     pub pessimistic_cost: bool,
     /// OSRL's cost backup without the done mask.
     pub cost_without_done_mask: bool,

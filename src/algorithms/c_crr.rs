@@ -46,12 +46,12 @@ pub struct CCrrConfig {
     pub normalize_observations: bool,
     /// Read the twin cost critics pessimistically (the larger, in the cost target, J_c and A_c)
     /// instead of OmniSafe's smaller one, whose optimism compounds through the backup and leaves
-    /// Q_c under the data's discounted cost (results/offline-safe-pointgoal1-sac.md).
+    /// Q_c under the data's discounted cost (results/offline-safe-navigation.md).
     pub pessimistic_cost: bool,
     /// Standardize A = A_r − λ·A_c over the batch before the weight, w = exp((A − mean A) /
     /// (std A · β)): the weights' spread then no longer grows with λ and the critics' scale (at
     /// β = 0.1 and λ ≈ 9 the raw weights hit the 10¹⁰ clip and the regression followed a few
-    /// samples; results/offline-safe-pointgoal1-sac-10k.md). false: OmniSafe's raw advantages.
+    /// samples; results/offline-safe-navigation.md). false: OmniSafe's raw advantages.
     pub standardize_advantage: bool,
 }
 

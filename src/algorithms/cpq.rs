@@ -17,7 +17,7 @@
 //! Chosen (spec quirk fixed): q_ood comes from the online cost critic with its gradient, so the
 //! push-up acts; `faithful_osrl = true` takes it from the target critic without gradient, as OSRL,
 //! and with it OSRL's form of everything below. With the gradient on, OSRL's form of the rest
-//! fails differently (measured on PointGoal1 φ = 0.2, results/offline-safe-pointgoal1-sac-10k.md):
+//! fails differently (measured on PointGoal1 φ = 0.2, results/offline-safe-navigation.md):
 //! q_ood rises 61 → 180 against ĉ_ood = 6 in 3k updates, every policy action reads unsafe, the
 //! actor's loss is 0 and it never moves. Hence three flags:
 //!   `ood_over_flagged` (default on): q_ood averages the flagged actions; OSRL averages all N·B
@@ -75,7 +75,7 @@ pub struct CpqConfig {
     pub unsafe_descends_cost: bool,
     /// A behaviour-cloning term in the actor, + w·mean(−log π(a|s)) on the batch's data actions
     /// (not in CPQ or OSRL; 0: off). Without it the actor has nothing that holds it near the data
-    /// once its actions read unsafe or safe everywhere (results/offline-safe-pointgoal1-sac-10k.md).
+    /// once its actions read unsafe or safe everywhere (results/offline-safe-navigation.md).
     pub bc_weight: f64,
     pub reward_scale: f32,
     pub cost_scale: f32,

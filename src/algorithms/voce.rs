@@ -65,7 +65,7 @@ pub enum ConstraintStates {
     Batch,
     /// Dataset initial states, as the paper's Eq. 8 writes the constraint (E over ρ(s0)): the
     /// discounted cost of an episode started where the policy starts. On PointGoal1 φ = 0.2 it
-    /// read 6–25 % below the batch's and moved with it (results/offline-safe-pointgoal1-sac-10k.md).
+    /// read 6–25 % below the batch's and moved with it (results/offline-safe-navigation.md).
     Initial,
 }
 
@@ -92,12 +92,12 @@ pub struct VoceConfig {
     /// Weight of the `upper_bound` cost regularizer.
     pub cost_upper_bound_weight: f64,
     /// Read the twin cost critics by the larger member in the cost backup and the E-step (the
-    /// released code: the smaller, an optimism for a cost; results/offline-safe-pointgoal1-sac-10k.md).
+    /// released code: the smaller, an optimism for a cost; results/offline-safe-navigation.md).
     pub pessimistic_cost: bool,
     /// λ as a multiplier carried across batches: η is solved per batch with λ held, then λ takes
     /// one projected gradient step on the dual, λ ← λ + `lambda_lr`·(E_q[C] − ĉ) (the persistent
     /// dual of Acme's constrained MPO). false: the released code's per-batch solution of both,
-    /// which swings with each batch's cost estimate (results/offline-safe-pointgoal1-sac-10k.md).
+    /// which swings with each batch's cost estimate (results/offline-safe-navigation.md).
     pub persistent_lambda: bool,
     pub lambda_lr: f64,
     /// Which states the persistent λ's cost estimate averages over (needs `persistent_lambda`).
