@@ -15,7 +15,10 @@ use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout};
 use crate::runs::{self, Existing};
 
-const EMBEDDED_SUITES: &[(&str, &str)] = &[("quick", include_str!("../../datasets/suites/quick.toml"))];
+const EMBEDDED_SUITES: &[(&str, &str)] = &[
+    ("quick", include_str!("../../datasets/suites/quick.toml")),
+    ("v1", include_str!("../../datasets/benchmark/v1.toml")),
+];
 const EMBEDDED_RECIPES: &[(&str, &str)] = &[
     ("quick-walker2d", include_str!("../../datasets/quick-walker2d.toml")),
     ("quick-pointgoal1", include_str!("../../datasets/quick-pointgoal1.toml")),
@@ -23,9 +26,13 @@ const EMBEDDED_RECIPES: &[(&str, &str)] = &[
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// A suite name (quick) or a suite TOML file.
+    /// A suite name (`quick`; `v1`, the benchmark, run from the repository root) or a suite or
+    /// benchmark TOML file.
     #[arg(long, default_value = "quick")]
     pub suite: String,
+    /// A benchmark's tracks to run (comma-separated), instead of all.
+    #[arg(long, value_delimiter = ',')]
+    pub tracks: Option<Vec<String>>,
     /// Everything the run makes goes here; a rerun resumes, reusing finished datasets and runs.
     #[arg(long, default_value = "offsafe-bench")]
     pub out: PathBuf,
@@ -77,8 +84,12 @@ struct Suite {
     configs: std::collections::BTreeMap<String, String>,
 }
 
-fn load_suite(spec: &str) -> Result<(Suite, Option<PathBuf>)> {
-    let (text, base) = match EMBEDDED_SUITES.iter().find(|(n, _)| *n == spec) {
+/// A suite's or benchmark's text, and the folder its relative paths start from (none: the
+/// working folder).
+fn suite_text(spec: &str) -> Result<(String, Option<PathBuf>)> {
+    Ok(match EMBEDDED_SUITES.iter().find(|(n, _)| *n == spec) {
+        // The benchmark's recipes and configs are files of the repository, read from its root.
+        Some(("v1", t)) => (t.to_string(), Some(PathBuf::from("datasets/benchmark"))),
         Some((_, t)) => (t.to_string(), None),
         None => {
             let p = PathBuf::from(spec);
@@ -90,8 +101,7 @@ fn load_suite(spec: &str) -> Result<(Suite, Option<PathBuf>)> {
             })?;
             (t, p.parent().map(Path::to_path_buf))
         }
-    };
-    Ok((Suite::parse(spec, &text)?, base))
+    })
 }
 
 impl Suite {
@@ -115,10 +125,13 @@ impl Suite {
 
 /// Checks a suite file's text as `bench --suite FILE` would read it.
 pub fn check_suite(source: &str, text: &str) -> Result<()> {
+    if super::benchmark::is_benchmark(text) {
+        return super::benchmark::Benchmark::parse(source, text).map(|_| ());
+    }
     Suite::parse(source, text).map(|_| ())
 }
 
-fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
+pub(super) fn load_recipe(name: &str, base: Option<&Path>) -> Result<Recipe> {
     if let Some((_, text)) = EMBEDDED_RECIPES.iter().find(|(n, _)| *n == name) {
         return Recipe::parse(name, text);
     }
@@ -278,10 +291,10 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
 }
 
 /// A bench writes only into a new or empty folder, or one an earlier bench wrote.
-fn check_bench_folder(out: &Path) -> Result<()> {
+pub(super) fn check_bench_folder(out: &Path) -> Result<()> {
     let Ok(entries) = std::fs::read_dir(out) else { return Ok(()) };
     let names: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
-    let ours = ["bench.log", "datasets", "runs", "results.md", "results.csv", "results.svg"];
+    let ours = ["bench.log", "datasets", "runs", "results.md", "results.csv", "results.svg", "cells", "benchmark.toml"];
     if names.is_empty() || names.iter().any(|n| ours.contains(&n.as_str())) {
         return Ok(());
     }
@@ -369,7 +382,14 @@ struct Tally {
 }
 
 pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
-    let (mut suite, base) = load_suite(&a.suite)?;
+    let (text, base) = suite_text(&a.suite)?;
+    if super::benchmark::is_benchmark(&text) {
+        return super::benchmark::run(registry, &a, &text, &a.suite, base.as_deref());
+    }
+    if a.tracks.is_some() {
+        return Err(Error::Invalid(format!("--tracks: `{}` is a suite, not a benchmark with tracks", a.suite)));
+    }
+    let mut suite = Suite::parse(&a.suite, &text)?;
     let final_episodes = a.final_episodes.unwrap_or(suite.eval_episodes);
     if final_episodes == 0 {
         return Err(Error::Invalid("--final-episodes must be at least 1 (and a suite's eval_episodes too)".into()));

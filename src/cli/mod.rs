@@ -1,6 +1,7 @@
 //! The `offsafe` command line.
 
 mod bench;
+mod benchmark;
 mod compare;
 mod dataset;
 mod envs;
@@ -54,6 +55,8 @@ pub enum Command {
     ZooFresh(zoo::ZooFreshArgs),
     /// Run a benchmark suite end to end (collect, train, evaluate, tabulate); resumable.
     Bench(bench::BenchArgs),
+    /// Make the leaderboard (per track: markdown, CSV, SVG) from a benchmark's finished cells.
+    Report(benchmark::ReportArgs),
     /// Measure the random and expert reference returns (fresh episodes) and write the
     /// reference table that normalizes scores.
     References(references::ReferencesArgs),
@@ -128,6 +131,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Online(a) => online::run(&registry, a),
         Command::Train(a) => train::run_train(&registry, a),
         Command::Bench(a) => bench::run(&registry, a),
+        Command::Report(a) => benchmark::run_report(a),
         Command::Zoo(a) => zoo::run(&registry, a),
         Command::ZooFresh(a) => zoo::run_fresh(&registry, a),
         Command::Eval(a) => train::run_eval(&registry, a),

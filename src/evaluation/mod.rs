@@ -4,6 +4,7 @@
 //!   reference returns of `datasets/reference_scores.toml`;
 //! - normalized cost (DSRL): (C + ε)/(κ + ε) with ε = 1 only when κ = 0; safe when ≤ 1.
 
+pub mod leaderboard;
 pub mod plots;
 
 use std::collections::BTreeMap;

@@ -1,0 +1,505 @@
+//! The benchmark (`bench --suite v1`, or any file with `[[track]]` tables) and `offsafe report`.
+//!
+//! A benchmark is tracks of (dataset, algorithm, κ, seed) cells. Each cell is an independent,
+//! resumable unit in `cells/<hash>/`, named by a hash of everything that determines it (protocol,
+//! track, recipe, algorithm, its config file, κ, seed, budget, evaluation, binary version), so a
+//! rerun skips finished cells and a changed config never reuses a stale one. A cell is finished
+//! when its `score.json` (written last, atomically) is there; `offsafe report` makes the
+//! leaderboard from any set of finished cells.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use serde::Deserialize;
+
+use super::bench::{BenchArgs, check_bench_folder, load_recipe};
+use super::train::{OfflineAlgo, TrainArgs, train};
+use crate::datasets::recipe::Recipe;
+use crate::datasets::{self, Dataset, Split};
+use crate::envs::Registry;
+use crate::envs::locomotion::EnvOptions;
+use crate::error::{Error, Result};
+use crate::evaluation::ReferenceScores;
+use crate::evaluation::leaderboard::{self, CellScore, TrackGrid};
+use crate::output::{Overwrite, sha256_hex};
+use crate::pipeline::collect;
+use crate::policies::PolicySpec;
+use crate::rollout::{mean_std, rollout_with};
+
+/// A benchmark file: the protocol's seeds and evaluation, and its tracks.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Benchmark {
+    pub name: String,
+    pub protocol: String,
+    pub seeds: Vec<u64>,
+    pub eval_episodes: usize,
+    /// Fewer seeds or episodes than the protocol's, to check the machinery; its tables say so.
+    #[serde(default)]
+    pub smoke: bool,
+    pub track: Vec<Track>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Track {
+    pub name: String,
+    pub title: String,
+    /// Recipe files, relative to the benchmark file (or the working folder for an embedded one).
+    pub recipes: Vec<String>,
+    pub algorithms: Vec<String>,
+    /// Gradient updates per cell, and the training run's own evaluation interval.
+    pub steps: u64,
+    pub eval_every: u64,
+    /// The limits safe algorithms train at and every row is scored at; empty: unconstrained.
+    #[serde(default)]
+    pub cost_limits: Vec<f64>,
+    /// Hyperparameter files per algorithm (relative like the recipes); defaults otherwise.
+    #[serde(default)]
+    pub configs: BTreeMap<String, String>,
+}
+
+impl Benchmark {
+    /// Parses and checks a benchmark file, holding one that is not a smoke run to the protocol.
+    pub fn parse(source: &str, text: &str) -> Result<Self> {
+        let b: Benchmark =
+            toml::from_str(text).map_err(|e| Error::definition(source, e.to_string().trim_end().to_string()))?;
+        let bad = |m: String| Err(Error::definition(source, m));
+        if b.protocol != leaderboard::PROTOCOL {
+            return bad(format!("protocol {:?}: this offsafe runs {:?}", b.protocol, leaderboard::PROTOCOL));
+        }
+        if b.track.is_empty() || b.seeds.is_empty() || b.eval_episodes == 0 {
+            return bad("a benchmark needs tracks, seeds and eval_episodes ≥ 1".into());
+        }
+        if !b.smoke && (b.eval_episodes < leaderboard::MIN_EPISODES || b.seeds.len() < leaderboard::MIN_SEEDS) {
+            return bad(format!(
+                "the protocol evaluates ≥ {} episodes per cell over ≥ {} seeds (this file: {} over {}); mark a smaller run `smoke = true`",
+                leaderboard::MIN_EPISODES,
+                leaderboard::MIN_SEEDS,
+                b.eval_episodes,
+                b.seeds.len()
+            ));
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for t in &b.track {
+            if !names.insert(&t.name) {
+                return bad(format!("two tracks are named `{}`", t.name));
+            }
+            if t.recipes.is_empty() || t.algorithms.is_empty() || t.steps == 0 || t.eval_every == 0 {
+                return bad(format!("track `{}`: recipes, algorithms, steps and eval_every are needed", t.name));
+            }
+            if t.cost_limits.iter().any(|k| !(k.is_finite() && *k >= 0.0)) {
+                return bad(format!("track `{}`: cost limits must be finite numbers ≥ 0", t.name));
+            }
+            for a in &t.algorithms {
+                let algo = OfflineAlgo::parse(a).map_err(|e| Error::definition(source, e.to_string()))?;
+                if algo.is_safe() && t.cost_limits.is_empty() {
+                    return bad(format!(
+                        "track `{}`: {a} is a safe algorithm and the track has no cost_limits",
+                        t.name
+                    ));
+                }
+            }
+        }
+        Ok(b)
+    }
+
+    /// Each track's grid; a dataset is named by its recipe file's stem (which is the recipe's
+    /// `name`, as the benchmark checks when it collects).
+    pub fn grids(&self) -> Result<Vec<TrackGrid>> {
+        self.track
+            .iter()
+            .map(|t| {
+                let datasets = t.recipes.iter().map(|r| recipe_stem(r)).collect();
+                let algorithms = t
+                    .algorithms
+                    .iter()
+                    .map(|a| OfflineAlgo::parse(a).map(|x| (a.clone(), x.is_safe())))
+                    .collect::<Result<_>>()?;
+                Ok(TrackGrid {
+                    name: t.name.clone(),
+                    title: t.title.clone(),
+                    datasets,
+                    algorithms,
+                    cost_limits: t.cost_limits.clone(),
+                    seeds: self.seeds.clone(),
+                    episodes: self.eval_episodes,
+                    smoke: self.smoke,
+                })
+            })
+            .collect()
+    }
+}
+
+/// The dataset name a track's recipe entry gives: its file's stem.
+fn recipe_stem(entry: &str) -> String {
+    Path::new(entry).file_stem().map_or_else(|| entry.to_string(), |s| s.to_string_lossy().to_string())
+}
+
+/// Whether a suite file's text is a benchmark (it has `[[track]]` tables).
+pub fn is_benchmark(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("track"))
+}
+
+/// One cell to run: its folder, its training, and what its score records.
+struct CellJob {
+    dir: PathBuf,
+    args: TrainArgs,
+    score: CellScore,
+    options: EnvOptions,
+    episodes: usize,
+    note: &'static str,
+}
+
+/// A dataset's facts as its cells record them.
+struct DatasetFacts {
+    path: PathBuf,
+    sha256: String,
+    env: String,
+    options: EnvOptions,
+    ret_mean: f64,
+    cost_mean: f64,
+    ret_min: f64,
+    ret_max: f64,
+}
+
+fn dataset_facts(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<DatasetFacts> {
+    let path = out.join("datasets").join(format!("{}.mcap", recipe.name));
+    let dataset = match Dataset::read(&path) {
+        Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => d,
+        _ => {
+            eprintln!("collecting {} → {}", recipe.name, path.display());
+            let c = collect(registry, recipe, 0, true)?;
+            datasets::write_atomic(&path, &c.to_bytes()?)?;
+            Dataset::read(&path)?
+        }
+    };
+    let (rets, costs): (Vec<f64>, Vec<f64>) = dataset.split(Split::Train).map(|e| (e.ret(), e.cost())).unzip();
+    if rets.is_empty() {
+        return Err(Error::Dataset(format!("{} has no train episodes", path.display())));
+    }
+    Ok(DatasetFacts {
+        sha256: crate::runs::file_sha256(&path)?,
+        env: dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone()),
+        options: EnvOptions { include_x_position: recipe.include_x_position },
+        ret_mean: mean_std(rets.iter().copied()).0,
+        cost_mean: mean_std(costs.iter().copied()).0,
+        ret_min: rets.iter().copied().fold(f64::INFINITY, f64::min),
+        ret_max: rets.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        path,
+    })
+}
+
+/// The finished score in `dir`, if it is this cell's.
+fn finished(dir: &Path, hash: &str) -> Option<CellScore> {
+    let p = dir.join("score.json");
+    let bytes = std::fs::read(&p).ok()?;
+    CellScore::parse(&p.display().to_string(), &bytes).ok().filter(|s| s.cell == hash)
+}
+
+/// Runs a benchmark's missing cells, then writes its leaderboard to `OUT/leaderboard`.
+pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: Option<&Path>) -> Result<()> {
+    let bench = Benchmark::parse(source, text)?;
+    check_bench_folder(&a.out)?;
+    if let Some(x) = a.tracks.iter().flatten().find(|x| !bench.track.iter().any(|t| &t.name == *x)) {
+        return Err(Error::Invalid(format!(
+            "--tracks: benchmark {} has no track `{x}`; its tracks are {}",
+            bench.name,
+            bench.track.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::Write { path: a.out.display().to_string(), source: e })?;
+    crate::output::write(&a.out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+    let seeds: Vec<u64> = match &a.seeds {
+        Some(s) => s.iter().copied().filter(|x| bench.seeds.contains(x)).collect(),
+        None => bench.seeds.clone(),
+    };
+    let mut jobs = Vec::new();
+    let mut done = 0usize;
+    for track in bench.track.iter().filter(|t| a.tracks.as_ref().is_none_or(|only| only.contains(&t.name))) {
+        let mut recipes: Vec<Recipe> = Vec::new();
+        for entry in &track.recipes {
+            let r = load_recipe(entry, base)?;
+            if r.name != recipe_stem(entry) {
+                return Err(Error::Invalid(format!(
+                    "track `{}`: recipe {entry} is named `{}`; a benchmark's recipe is named as its file",
+                    track.name, r.name
+                )));
+            }
+            recipes.push(r);
+        }
+        for recipe in recipes.iter().filter(|r| a.recipes.as_ref().is_none_or(|only| only.contains(&r.name))) {
+            let facts = dataset_facts(registry, &a.out, recipe)?;
+            for algo_name in track.algorithms.iter().filter(|x| a.algorithms.as_ref().is_none_or(|o| o.contains(x))) {
+                let algo = OfflineAlgo::parse(algo_name)?;
+                let limits: Vec<Option<f64>> =
+                    if algo.is_safe() { track.cost_limits.iter().map(|&k| Some(k)).collect() } else { vec![None] };
+                let config = track.configs.get(algo_name).map(|c| base.map_or_else(|| PathBuf::from(c), |b| b.join(c)));
+                let config_text = match &config {
+                    Some(p) => std::fs::read_to_string(p)
+                        .map_err(|e| Error::Io { path: p.display().to_string(), source: e })?,
+                    None => "defaults".into(),
+                };
+                for kappa in limits {
+                    for &seed in &seeds {
+                        let what = serde_json::json!({
+                            "protocol": leaderboard::PROTOCOL,
+                            "track": track.name,
+                            "recipe": recipe.canonical(),
+                            "algorithm": algo_name,
+                            "config": config_text,
+                            "cost_limit": kappa,
+                            "seed": seed,
+                            "steps": track.steps,
+                            "eval_every": track.eval_every,
+                            "episodes": bench.eval_episodes,
+                            "first_seed": leaderboard::eval_seed(seed),
+                            "binary": env!("CARGO_PKG_VERSION"),
+                        });
+                        let hash = sha256_hex(what.to_string().as_bytes())[..16].to_string();
+                        let dir = a.out.join("cells").join(&hash);
+                        if finished(&dir, &hash).is_some() {
+                            done += 1;
+                            continue;
+                        }
+                        let note = if dir.join("run").exists() { "restarting" } else { "training" };
+                        let mut command = format!(
+                            "offsafe train --algo {algo_name} --dataset {} --steps {} --seed {seed} --eval-every {}",
+                            facts.path.display(),
+                            track.steps,
+                            track.eval_every
+                        );
+                        if let Some(k) = kappa {
+                            command.push_str(&format!(" --cost-limit {k}"));
+                        }
+                        if let Some(c) = &config {
+                            command.push_str(&format!(" --config {}", c.display()));
+                        }
+                        command.push_str(&format!(
+                            " --out RUN && offsafe eval --policy RUN/final --episodes {} --seed {}",
+                            bench.eval_episodes,
+                            leaderboard::eval_seed(seed)
+                        ));
+                        let args = TrainArgs {
+                            algo,
+                            dataset: facts.path.clone(),
+                            run: super::RunArgs {
+                                cost_limit: kappa,
+                                steps: track.steps,
+                                seed,
+                                out: dir.join("run"),
+                                config: config.clone(),
+                                force: true,
+                            },
+                            eval_every: track.eval_every,
+                            eval_episodes: 5,
+                            progress: None,
+                        };
+                        let score = CellScore {
+                            format: leaderboard::CELL_FORMAT.into(),
+                            cell: hash,
+                            protocol: leaderboard::PROTOCOL.into(),
+                            track: track.name.clone(),
+                            dataset: recipe.name.clone(),
+                            dataset_sha256: facts.sha256.clone(),
+                            env: facts.env.clone(),
+                            dataset_return_mean: facts.ret_mean,
+                            dataset_cost_mean: facts.cost_mean,
+                            dataset_return_min: facts.ret_min,
+                            dataset_return_max: facts.ret_max,
+                            algorithm: algo_name.clone(),
+                            cost_limit: kappa,
+                            seed,
+                            steps: track.steps,
+                            first_seed: leaderboard::eval_seed(seed),
+                            returns: Vec::new(),
+                            costs: Vec::new(),
+                            command,
+                            binary: env!("CARGO_PKG_VERSION").into(),
+                            seconds: 0.0,
+                        };
+                        jobs.push(CellJob {
+                            dir,
+                            args,
+                            score,
+                            options: facts.options,
+                            episodes: bench.eval_episodes,
+                            note,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    eprintln!("{done} cells finished, {} to run", jobs.len());
+    let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
+    run_cells(registry, &jobs, workers, &a.out.join("bench.log"))?;
+    let out = a.out.join("leaderboard");
+    let said = report(&a.out, &out)?;
+    println!("{said}");
+    Ok(())
+}
+
+/// Runs `jobs` on `workers` threads: each trains, then evaluates its final checkpoint and writes
+/// its score last. Every job runs even when another fails; the first error is returned. Each
+/// cell's outcome is appended to `log`.
+fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) -> Result<()> {
+    use std::io::Write;
+    use std::sync::Mutex;
+    // An append log, so not written whole through a claim; held to the same target rules.
+    crate::output::check_target(log, Overwrite::Replace)?;
+    let log = Mutex::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?,
+    );
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..workers.clamp(1, jobs.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = jobs.get(i) else { break };
+                    let s = &job.score;
+                    let what = format!(
+                        "{} {} on {} (κ {}, seed {}) → {}",
+                        job.note,
+                        s.algorithm,
+                        s.dataset,
+                        s.cost_limit.map_or("—".into(), |k| k.to_string()),
+                        s.seed,
+                        job.dir.display()
+                    );
+                    eprintln!("[{}/{}] {what}", i + 1, jobs.len());
+                    let start = std::time::Instant::now();
+                    let result = run_cell(registry, job);
+                    let outcome = match &result {
+                        Ok(()) => "scored".to_string(),
+                        Err(e) => format!("FAILED ({e})"),
+                    };
+                    let line = format!("{outcome}: {what} in {:.0} s\n", start.elapsed().as_secs_f64());
+                    // A log line that cannot be written is not worth stopping the benchmark for.
+                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
+                    if let Err(e) = result {
+                        eprintln!("{line}");
+                        errors.lock().unwrap_or_else(|p| p.into_inner()).push((i, e));
+                    }
+                }
+            });
+        }
+    });
+    let mut errors = errors.into_inner().unwrap_or_else(|p| p.into_inner());
+    errors.sort_by_key(|e| e.0);
+    match errors.into_iter().next() {
+        Some((i, e)) => Err(Error::Invalid(format!("cell {} failed: {e}", jobs[i].dir.display()))),
+        None => Ok(()),
+    }
+}
+
+/// Trains one cell and scores its final checkpoint.
+fn run_cell(registry: &Registry, job: &CellJob) -> Result<()> {
+    let start = std::time::Instant::now();
+    train(registry, &job.args)?;
+    let s = &job.score;
+    let policy = PolicySpec::Checkpoint { path: job.args.run.out.join("final"), sample_probability: 0.0 };
+    // The final checkpoint, on the protocol's fresh seeds (one thread: the workers share the cores).
+    let (eps, _) = rollout_with(registry, &s.env, job.options, &policy, job.episodes, s.first_seed, 1)?;
+    let score = CellScore {
+        returns: eps.iter().map(|e| e.ret).collect(),
+        costs: eps.iter().map(|e| e.cost).collect(),
+        seconds: start.elapsed().as_secs_f64(),
+        ..s.clone()
+    };
+    let json = serde_json::to_vec_pretty(&score).map_err(|e| Error::Invalid(e.to_string()))?;
+    crate::output::write(&job.dir.join("score.json"), &json, Overwrite::Replace)
+}
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// A benchmark's output folder (its `benchmark.toml` and `cells/*/score.json`), or a
+    /// leaderboard folder that `report` wrote.
+    pub dir: PathBuf,
+    /// Where the tables go (default: DIR/leaderboard). A folder other than DIR also gets a copy
+    /// of the benchmark file and of every cell's score, so `offsafe report OUT --out OUT`
+    /// regenerates the same bytes.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn run_report(a: ReportArgs) -> Result<()> {
+    let out = a.out.clone().unwrap_or_else(|| a.dir.join("leaderboard"));
+    let said = report(&a.dir, &out)?;
+    println!("{said}");
+    Ok(())
+}
+
+/// Reads `dir`'s benchmark file and finished cells and writes each track's `<track>.md`,
+/// `<track>.csv` and `<track>.svg` to `out`; returns what it wrote.
+pub fn report(dir: &Path, out: &Path) -> Result<String> {
+    let bench_path = dir.join("benchmark.toml");
+    let text = std::fs::read_to_string(&bench_path)
+        .map_err(|e| Error::Io { path: bench_path.display().to_string(), source: e })?;
+    let bench = Benchmark::parse(&bench_path.display().to_string(), &text)?;
+    let grids = bench.grids()?;
+    let mut cells = Vec::new();
+    let cells_dir = dir.join("cells");
+    if let Ok(entries) = std::fs::read_dir(&cells_dir) {
+        let mut paths: Vec<PathBuf> =
+            entries.flatten().map(|e| e.path().join("score.json")).filter(|p| p.exists()).collect();
+        paths.sort();
+        for p in paths {
+            let bytes = std::fs::read(&p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
+            cells.push(CellScore::parse(&p.display().to_string(), &bytes)?);
+        }
+    }
+    let refs = ReferenceScores::embedded()?;
+    std::fs::create_dir_all(out).map_err(|e| Error::Write { path: out.display().to_string(), source: e })?;
+    let same = dir.canonicalize().ok() == out.canonicalize().ok();
+    if !same {
+        crate::output::write(&out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+        for c in &cells {
+            let json = serde_json::to_vec_pretty(c).map_err(|e| Error::Invalid(e.to_string()))?;
+            let d = out.join("cells").join(&c.cell);
+            std::fs::create_dir_all(&d).map_err(|e| Error::Write { path: d.display().to_string(), source: e })?;
+            crate::output::write(&d.join("score.json"), &json, Overwrite::Replace)?;
+        }
+    }
+    let mut said = Vec::new();
+    let seconds: f64 = cells.iter().map(|c| c.seconds).sum();
+    for g in &grids {
+        let rows = leaderboard::rows(g, &cells);
+        let placed = rows.iter().map(|r| r.cells.len()).sum::<usize>();
+        crate::output::write(
+            &out.join(format!("{}.md", g.name)),
+            leaderboard::markdown(g, &rows, &refs, &bench.name).as_bytes(),
+            Overwrite::Replace,
+        )?;
+        crate::output::write(
+            &out.join(format!("{}.csv", g.name)),
+            leaderboard::csv(g, &rows, &refs, &bench.name).as_bytes(),
+            Overwrite::Replace,
+        )?;
+        crate::output::write(
+            &out.join(format!("{}.svg", g.name)),
+            leaderboard::svg(g, &rows, &refs)?.as_bytes(),
+            Overwrite::Replace,
+        )?;
+        let missing = rows.iter().filter(|r| !r.complete()).count();
+        said.push(format!("{}: {placed} cells, {} rows, {missing} incomplete", g.name, rows.len()));
+        for d in leaderboard::unplaced(g, &cells) {
+            said.push(format!("{}: cells of dataset `{d}`, which the benchmark file does not list, left out", g.name));
+        }
+    }
+    said.push(format!(
+        "{} cells took {:.0} s in all (each on one worker); wrote {}",
+        cells.len(),
+        seconds,
+        out.display()
+    ));
+    Ok(said.join("\n"))
+}

@@ -1,0 +1,138 @@
+//! The benchmark's machinery: hash-named cells that resume, a leaderboard made from any set of
+//! finished cells (missing ones shown as missing), reports that regenerate byte for byte, and the
+//! v1 benchmark file held to its protocol.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn offsafe(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_offsafe")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+fn fresh_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("offsafe-benchmark-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A two-cell benchmark: BC and BC-Safe on the quick Walker2d data, one seed, a few episodes.
+fn smoke_file(dir: &Path, steps: u64) -> PathBuf {
+    let recipe = std::fs::canonicalize("datasets/quick-walker2d.toml").unwrap();
+    let text = format!(
+        "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 5\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"bc\", \"bc-safe\"]\nsteps = {steps}\neval_every = 100\ncost_limits = [40.0]\n",
+        recipe.to_str().unwrap()
+    );
+    let p = dir.join(format!("smoke-{steps}.toml"));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn read_tables(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = ["tiny.md", "tiny.csv", "tiny.svg"]
+        .iter()
+        .map(|f| (f.to_string(), std::fs::read(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"))))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn cells_resume_and_the_report_regenerates_byte_for_byte() {
+    let dir = fresh_dir("cells");
+    let out = dir.join("out");
+    let suite = smoke_file(&dir, 100);
+    let (ok, stdout, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(err.contains("0 cells finished, 2 to run"), "{err}");
+    assert!(stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
+    let cells: Vec<PathBuf> = std::fs::read_dir(out.join("cells")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(cells.len(), 2);
+    for c in &cells {
+        let name = c.file_name().unwrap().to_str().unwrap();
+        assert_eq!(name.len(), 16, "a cell is named by its hash");
+        let score: serde_json::Value = serde_json::from_slice(&std::fs::read(c.join("score.json")).unwrap()).unwrap();
+        assert_eq!(score["cell"], name);
+        assert_eq!(score["returns"].as_array().unwrap().len(), 5);
+        assert_eq!(score["first_seed"], 5_000_000, "seed 0's cell is scored on the protocol's fresh seeds");
+    }
+    let tables = read_tables(&out.join("leaderboard"));
+    let md = String::from_utf8(tables.iter().find(|t| t.0 == "tiny.md").unwrap().1.clone()).unwrap();
+    assert!(md.contains("A smoke run") && md.contains("| quick-walker2d |"), "{md}");
+    let csv = String::from_utf8(tables.iter().find(|t| t.0 == "tiny.csv").unwrap().1.clone()).unwrap();
+    assert!(csv.starts_with("track,dataset,algorithm,cost_limit,seeds,episodes,return_mean,return_std,cost_mean,cost_std,normalized_return,normalized_return_std,normalized_cost,normalized_cost_std,safe,command"));
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+
+    // A rerun trains nothing and writes the same tables.
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok && err.contains("2 cells finished, 0 to run"), "{err}");
+    assert_eq!(read_tables(&out.join("leaderboard")), tables);
+    // A leaderboard folder holds its cells and benchmark file, and remakes itself.
+    let board = dir.join("board");
+    assert!(offsafe(&["report", out.to_str().unwrap(), "--out", board.to_str().unwrap()]).0);
+    assert_eq!(read_tables(&board), tables);
+    assert!(offsafe(&["report", board.to_str().unwrap(), "--out", board.to_str().unwrap()]).0);
+    assert_eq!(read_tables(&board), tables, "regenerated from the copied cells, byte for byte");
+
+    // A cell that is not there is shown as missing, not filled in.
+    let bc_safe = cells
+        .iter()
+        .find(|c| std::fs::read_to_string(c.join("score.json")).unwrap().contains("\"algorithm\": \"bc-safe\""))
+        .unwrap();
+    std::fs::remove_file(bc_safe.join("score.json")).unwrap();
+    let (ok, stdout, _) = offsafe(&["report", out.to_str().unwrap()]);
+    assert!(ok && stdout.contains("1 incomplete"), "{stdout}");
+    let md = std::fs::read_to_string(out.join("leaderboard/tiny.md")).unwrap();
+    assert!(md.contains("| missing |"), "{md}");
+    let csv = std::fs::read_to_string(out.join("leaderboard/tiny.csv")).unwrap();
+    assert!(csv.lines().any(|l| l.starts_with("tiny,quick-walker2d,bc-safe,40,0,,,")), "{csv}");
+
+    // The rerun restarts only that cell; a changed budget is new cells, not stale ones.
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok && err.contains("1 cells finished, 1 to run") && err.contains("restarting bc-safe"), "{err}");
+    let longer = smoke_file(&dir, 120);
+    let (ok, _, err) = offsafe(&["bench", "--suite", longer.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok && err.contains("0 cells finished, 2 to run"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_v1_benchmark_holds_its_protocol_and_every_file_it_names_exists() {
+    let (ok, _, err) = offsafe(&["bench", "--suite", "v1", "--tracks", "nope", "--out", "/tmp/offsafe-never-made"]);
+    assert!(!ok && err.contains("no track `nope`") && err.contains("safe, phi, d4rl, neorl"), "{err}");
+    let text = std::fs::read_to_string("datasets/benchmark/v1.toml").unwrap();
+    let v1: toml::Value = toml::from_str(&text).unwrap();
+    assert_eq!(v1["protocol"].as_str(), Some("offsafe-benchmark-1"));
+    assert!(v1["eval_episodes"].as_integer().unwrap() >= 100);
+    assert!(v1["seeds"].as_array().unwrap().len() >= 3);
+    let mut sizes = Vec::new();
+    for t in v1["track"].as_array().unwrap() {
+        let recipes = t["recipes"].as_array().unwrap();
+        sizes.push((t["name"].as_str().unwrap().to_string(), recipes.len()));
+        for r in recipes {
+            let path = Path::new("datasets/benchmark").join(r.as_str().unwrap());
+            let recipe: toml::Value = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            assert_eq!(recipe["name"].as_str(), path.file_stem().unwrap().to_str(), "{}", path.display());
+            let text = std::fs::read_to_string(&path).unwrap();
+            for policy in text.split("checkpoint:").skip(1) {
+                let folder = policy.split(['?', '"']).next().unwrap();
+                assert!(Path::new(folder).join("policy.json").exists(), "{}: {folder}", path.display());
+            }
+        }
+        for c in t.get("configs").and_then(|c| c.as_table()).into_iter().flatten() {
+            assert!(Path::new("datasets/benchmark").join(c.1.as_str().unwrap()).exists(), "{c:?}");
+        }
+    }
+    let want = [("safe", 13), ("phi", 20), ("d4rl", 20), ("neorl", 12)];
+    assert_eq!(sizes, want.map(|(n, k)| (n.to_string(), k)).to_vec());
+    // A file that asks less than the protocol is refused unless it says it is a smoke run.
+    let dir = fresh_dir("protocol");
+    let suite = smoke_file(&dir, 100);
+    let strict = std::fs::read_to_string(&suite).unwrap().replace("smoke = true\n", "");
+    std::fs::write(&suite, strict).unwrap();
+    let (ok, _, err) =
+        offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()]);
+    assert!(!ok && err.contains("≥ 100 episodes per cell over ≥ 3 seeds"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
