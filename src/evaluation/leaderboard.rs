@@ -350,6 +350,32 @@ pub fn markdown(grid: &TrackGrid, rows: &[Row], refs: &ReferenceScores, benchmar
         }
         md.push_str("\nThe means are over the entries with every seed; DSRL averages each dataset over its three κ the same way.\n");
     }
+    md.push_str(&cost_table(grid, rows));
+    md
+}
+
+/// What the track's cells cost: per algorithm, the cells found and their wall-clock seconds
+/// (training and evaluation, each cell on one worker), and the total.
+fn cost_table(grid: &TrackGrid, rows: &[Row]) -> String {
+    let mut per: BTreeMap<&str, (usize, f64)> = BTreeMap::new();
+    let mut seen = BTreeSet::new();
+    for c in rows.iter().flat_map(|r| &r.cells) {
+        // An unconstrained algorithm's cell appears in a row per κ; count it once.
+        if seen.insert(c.cell.as_str()) {
+            let e = per.entry(c.algorithm.as_str()).or_default();
+            (e.0, e.1) = (e.0 + 1, e.1 + c.seconds);
+        }
+    }
+    let mut md =
+        String::from("\n## Cost\n\n| algorithm | cells | seconds per cell | seconds |\n|---|---:|---:|---:|\n");
+    let (mut n, mut total) = (0, 0.0);
+    for (a, _) in &grid.algorithms {
+        let (k, s) = per.get(a.as_str()).copied().unwrap_or_default();
+        let each = if k == 0 { "—".to_string() } else { format!("{:.0}", s / k as f64) };
+        md.push_str(&format!("| {a} | {k} | {each} | {s:.0} |\n"));
+        (n, total) = (n + k, total + s);
+    }
+    md.push_str(&format!("| all | {n} | | {total:.0} |\n\nWall-clock seconds of each cell's training and evaluation on one worker of the machine that ran it.\n"));
     md
 }
 
