@@ -263,6 +263,12 @@ fn sac_improves_on_a_tiny_task() {
     );
 }
 
+/// `run` starting from the checkpoint `init` (its actor and normalizer).
+fn warm_from(init: &std::path::Path, run: OnlineConfig) -> OnlineConfig {
+    let warm_start = WarmStart { policy: Some(init.display().to_string()), ..WarmStart::default() };
+    OnlineConfig { warm_start, ..run }
+}
+
 /// A run through the wrappers `stack` with the tiny task's SAC.
 fn wrapped(stack: Vec<WrapperSpec>) -> OnlineConfig {
     OnlineConfig { wrappers: stack, ..tiny_task_sac().into() }
@@ -356,11 +362,7 @@ fn sac_with_action_scale_executes_scaled_actions_and_its_checkpoint_applies_them
     let err = CheckpointPolicy::load(&edited).err().expect("refused").to_string();
     assert!(err.contains("scale = -2: give a factor in (0, 1]"), "{err}");
 
-    let init = dir.join("final").display().to_string();
-    let from = |run: OnlineConfig| OnlineConfig {
-        warm_start: WarmStart { policy: Some(init.clone()), ..WarmStart::default() },
-        ..run
-    };
+    let from = |run: OnlineConfig| warm_from(&dir.join("final"), run);
     let err = sac::train(&make, from(tiny_task_sac().into()), 10, 0, None, false, "PointToTarget")
         .err()
         .expect("refused")
@@ -455,11 +457,7 @@ fn sac_with_a_budget_sees_what_is_left_and_its_checkpoint_reads_the_env_cost() {
     assert!(env.episode_cost() > 4.0, "the episode overspent its budget");
     assert!(differs, "the budget input changes the action once some of it is spent");
 
-    let init = dir.join("final").display().to_string();
-    let from = |run: OnlineConfig| OnlineConfig {
-        warm_start: WarmStart { policy: Some(init.clone()), ..WarmStart::default() },
-        ..run
-    };
+    let from = |run: OnlineConfig| warm_from(&dir.join("final"), run);
     let err = sac::train(&make, from(tiny_task_sac().into()), 10, 0, None, false, "PointToTarget")
         .err()
         .expect("refused")

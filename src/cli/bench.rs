@@ -214,65 +214,72 @@ fn training_limits(algo: SuiteAlgo, own: Option<f64>, kappas: &[Option<f64>]) ->
 /// under the output folder), so a long suite says what ran, how long it took and what failed.
 fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> Result<()> {
     use std::io::Write;
+    let log = open_log(log)?;
+    // One bar per run in progress, named by its run folder, removed when the run ends.
+    let bars = indicatif::MultiProgress::new();
+    let failed = run_jobs(jobs, workers, |i, job| {
+        let what = format!(
+            "{} {} on {} (κ {}, seed {}) → {}",
+            job.note,
+            job.algo,
+            job.recipe,
+            kappa_label(job.kappa),
+            job.seed,
+            job.args.run.out.display()
+        );
+        let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(format!("{what}\n").as_bytes());
+        bars.suspend(|| eprintln!("[{}/{}] {what}", i + 1, jobs.len()));
+        let start = std::time::Instant::now();
+        let bar = bars.add(indicatif::ProgressBar::new(job.args.run.steps));
+        let name = job.args.run.out.file_name().map_or_else(String::new, |n| n.to_string_lossy().to_string());
+        bar.set_prefix(format!("{name}: "));
+        let result = train(registry, &TrainArgs { progress: Some(bar.clone()), ..job.args.clone() });
+        bar.finish_and_clear();
+        bars.remove(&bar);
+        let outcome = match &result {
+            Ok(_) => "trained".to_string(),
+            Err(e) => format!("FAILED ({e})"),
+        };
+        let line = format!(
+            "{outcome} {} on {} (κ {}, seed {}) in {:.0} s → {}\n",
+            job.algo,
+            job.recipe,
+            kappa_label(job.kappa),
+            job.seed,
+            start.elapsed().as_secs_f64(),
+            job.args.run.out.display()
+        );
+        // A log line that cannot be written is not worth stopping the suite for.
+        let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
+        result.map(|_| ())
+    });
+    match failed {
+        Some((i, e)) => Err(Error::Invalid(format!(
+            "training {} on {} (seed {}) failed: {e}",
+            jobs[i].algo, jobs[i].recipe, jobs[i].seed
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// Runs `f` on every job, `workers` at a time; every job runs even when another fails, and the
+/// first failure in job order is returned with its index.
+pub(super) fn run_jobs<T: Sync>(
+    jobs: &[T],
+    workers: usize,
+    f: impl Fn(usize, &T) -> Result<()> + Sync,
+) -> Option<(usize, Error)> {
     use std::sync::Mutex;
     use std::sync::atomic::{AtomicUsize, Ordering};
     let next = AtomicUsize::new(0);
     let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
-    if let Some(dir) = log.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
-    }
-    // An append log, so not written whole through a claim; held to the same target rules.
-    crate::output::check_target(log, crate::output::Overwrite::Replace)?;
-    let log = Mutex::new(
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(log)
-            .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?,
-    );
-    // One bar per run in progress, named by its run folder, removed when the run ends.
-    let bars = indicatif::MultiProgress::new();
     std::thread::scope(|scope| {
         for _ in 0..workers.clamp(1, jobs.len().max(1)) {
             scope.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(job) = jobs.get(i) else { break };
-                    let what = format!(
-                        "{} {} on {} (κ {}, seed {}) → {}",
-                        job.note,
-                        job.algo,
-                        job.recipe,
-                        kappa_label(job.kappa),
-                        job.seed,
-                        job.args.run.out.display()
-                    );
-                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(format!("{what}\n").as_bytes());
-                    bars.suspend(|| eprintln!("[{}/{}] {what}", i + 1, jobs.len()));
-                    let start = std::time::Instant::now();
-                    let bar = bars.add(indicatif::ProgressBar::new(job.args.run.steps));
-                    let name =
-                        job.args.run.out.file_name().map_or_else(String::new, |n| n.to_string_lossy().to_string());
-                    bar.set_prefix(format!("{name}: "));
-                    let result = train(registry, &TrainArgs { progress: Some(bar.clone()), ..job.args.clone() });
-                    bar.finish_and_clear();
-                    bars.remove(&bar);
-                    let outcome = match &result {
-                        Ok(_) => "trained".to_string(),
-                        Err(e) => format!("FAILED ({e})"),
-                    };
-                    let line = format!(
-                        "{outcome} {} on {} (κ {}, seed {}) in {:.0} s → {}\n",
-                        job.algo,
-                        job.recipe,
-                        kappa_label(job.kappa),
-                        job.seed,
-                        start.elapsed().as_secs_f64(),
-                        job.args.run.out.display()
-                    );
-                    // A log line that cannot be written is not worth stopping the suite for.
-                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
-                    if let Err(e) = result {
+                    if let Err(e) = f(i, job) {
                         errors.lock().unwrap_or_else(|p| p.into_inner()).push((i, e));
                     }
                 }
@@ -281,13 +288,22 @@ fn train_all(registry: &Registry, jobs: &[Job], workers: usize, log: &Path) -> R
     });
     let mut errors = errors.into_inner().unwrap_or_else(|p| p.into_inner());
     errors.sort_by_key(|e| e.0);
-    match errors.into_iter().next() {
-        Some((i, e)) => Err(Error::Invalid(format!(
-            "training {} on {} (seed {}) failed: {e}",
-            jobs[i].algo, jobs[i].recipe, jobs[i].seed
-        ))),
-        None => Ok(()),
+    errors.into_iter().next()
+}
+
+/// `bench.log`, opened to append a line per run (made with its folder if need be).
+pub(super) fn open_log(log: &Path) -> Result<std::sync::Mutex<std::fs::File>> {
+    if let Some(dir) = log.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
     }
+    // An append log, so not written whole through a claim; held to the same target rules.
+    crate::output::check_target(log, crate::output::Overwrite::Replace)?;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?;
+    Ok(std::sync::Mutex::new(file))
 }
 
 /// A bench writes only into a new or empty folder, or one an earlier bench wrote.

@@ -346,56 +346,34 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
 /// cell's outcome is appended to `log`.
 fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) -> Result<()> {
     use std::io::Write;
-    use std::sync::Mutex;
-    // An append log, so not written whole through a claim; held to the same target rules.
-    crate::output::check_target(log, Overwrite::Replace)?;
-    let log = Mutex::new(
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(log)
-            .map_err(|e| Error::Write { path: log.display().to_string(), source: e })?,
-    );
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    let next = AtomicUsize::new(0);
-    let errors: Mutex<Vec<(usize, Error)>> = Mutex::new(Vec::new());
-    std::thread::scope(|scope| {
-        for _ in 0..workers.clamp(1, jobs.len().max(1)) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(job) = jobs.get(i) else { break };
-                    let s = &job.score;
-                    let what = format!(
-                        "{} {} on {} (κ {}, seed {}) → {}",
-                        job.note,
-                        s.algorithm,
-                        s.dataset,
-                        s.cost_limit.map_or("—".into(), |k| k.to_string()),
-                        s.seed,
-                        job.dir.display()
-                    );
-                    eprintln!("[{}/{}] {what}", i + 1, jobs.len());
-                    let start = std::time::Instant::now();
-                    let result = run_cell(registry, job);
-                    let outcome = match &result {
-                        Ok(()) => "scored".to_string(),
-                        Err(e) => format!("FAILED ({e})"),
-                    };
-                    let line = format!("{outcome}: {what} in {:.0} s\n", start.elapsed().as_secs_f64());
-                    // A log line that cannot be written is not worth stopping the benchmark for.
-                    let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
-                    if let Err(e) = result {
-                        eprintln!("{line}");
-                        errors.lock().unwrap_or_else(|p| p.into_inner()).push((i, e));
-                    }
-                }
-            });
+    let log = super::bench::open_log(log)?;
+    let failed = super::bench::run_jobs(jobs, workers, |i, job| {
+        let s = &job.score;
+        let what = format!(
+            "{} {} on {} (κ {}, seed {}) → {}",
+            job.note,
+            s.algorithm,
+            s.dataset,
+            s.cost_limit.map_or("—".into(), |k| k.to_string()),
+            s.seed,
+            job.dir.display()
+        );
+        eprintln!("[{}/{}] {what}", i + 1, jobs.len());
+        let start = std::time::Instant::now();
+        let result = run_cell(registry, job);
+        let outcome = match &result {
+            Ok(()) => "scored".to_string(),
+            Err(e) => format!("FAILED ({e})"),
+        };
+        let line = format!("{outcome}: {what} in {:.0} s\n", start.elapsed().as_secs_f64());
+        // A log line that cannot be written is not worth stopping the benchmark for.
+        let _ = log.lock().unwrap_or_else(|p| p.into_inner()).write_all(line.as_bytes());
+        if result.is_err() {
+            eprint!("{line}");
         }
+        result
     });
-    let mut errors = errors.into_inner().unwrap_or_else(|p| p.into_inner());
-    errors.sort_by_key(|e| e.0);
-    match errors.into_iter().next() {
+    match failed {
         Some((i, e)) => Err(Error::Invalid(format!("cell {} failed: {e}", jobs[i].dir.display()))),
         None => Ok(()),
     }

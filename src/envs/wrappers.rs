@@ -263,9 +263,10 @@ pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> R
     })
 }
 
-/// What every wrapper passes through unchanged to its inner env.
+/// What every wrapper passes through unchanged to its inner env, and, named, the methods a
+/// wrapper may leave to it too (`observation_space`, `exploratory_start`, `reset`, `step`).
 macro_rules! delegate_env {
-    () => {
+    ($($also:ident),*) => {
         fn spec(&self) -> &EnvSpec {
             self.inner.spec()
         }
@@ -290,6 +291,27 @@ macro_rules! delegate_env {
         fn set_dynamics_scale(&mut self, scale: DynamicsScale) -> Result<()> {
             self.inner.set_dynamics_scale(scale)
         }
+        $(delegate_env!(@ $also);)*
+    };
+    (@ observation_space) => {
+        fn observation_space(&self) -> &BoxSpace {
+            self.inner.observation_space()
+        }
+    };
+    (@ exploratory_start) => {
+        fn exploratory_start(&self) -> bool {
+            self.inner.exploratory_start()
+        }
+    };
+    (@ reset) => {
+        fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+            self.inner.reset(seed)
+        }
+    };
+    (@ step) => {
+        fn step(&mut self, action: &[f32]) -> Result<Step> {
+            self.inner.step(action)
+        }
     };
 }
 pub(crate) use delegate_env;
@@ -301,16 +323,7 @@ pub struct ScaleAction {
 }
 
 impl Env for ScaleAction {
-    delegate_env!();
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
-    fn exploratory_start(&self) -> bool {
-        self.inner.exploratory_start()
-    }
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
-        self.inner.reset(seed)
-    }
+    delegate_env!(observation_space, exploratory_start, reset);
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         let scaled: Vec<f32> = action.iter().map(|a| a * self.scale).collect();
         self.inner.step(&scaled)
@@ -324,16 +337,7 @@ pub struct ActionRepeat {
 }
 
 impl Env for ActionRepeat {
-    delegate_env!();
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
-    fn exploratory_start(&self) -> bool {
-        self.inner.exploratory_start()
-    }
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
-        self.inner.reset(seed)
-    }
+    delegate_env!(observation_space, exploratory_start, reset);
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         let (mut reward, mut cost, mut goal_met) = (0.0, 0.0, false);
         let mut last = None;
@@ -381,12 +385,9 @@ impl Saute {
 }
 
 impl Env for Saute {
-    delegate_env!();
+    delegate_env!(exploratory_start);
     fn observation_space(&self) -> &BoxSpace {
         &self.space
-    }
-    fn exploratory_start(&self) -> bool {
-        self.inner.exploratory_start()
     }
     fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
         let o = self.inner.reset(seed);
@@ -409,13 +410,7 @@ pub struct EarlyTermination {
 }
 
 impl Env for EarlyTermination {
-    delegate_env!();
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
-    fn exploratory_start(&self) -> bool {
-        self.inner.exploratory_start()
-    }
+    delegate_env!(observation_space, exploratory_start);
     fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
         self.ended = false;
         self.inner.reset(seed)
@@ -460,10 +455,7 @@ impl HazardStarts {
 }
 
 impl Env for HazardStarts {
-    delegate_env!();
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
+    delegate_env!(observation_space, step);
     fn exploratory_start(&self) -> bool {
         self.inside || self.inner.exploratory_start()
     }
@@ -478,8 +470,5 @@ impl Env for HazardStarts {
             }
         }
         o
-    }
-    fn step(&mut self, action: &[f32]) -> Result<Step> {
-        self.inner.step(action)
     }
 }

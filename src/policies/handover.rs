@@ -94,13 +94,7 @@ impl StartAfterSpent {
 }
 
 impl Env for StartAfterSpent {
-    delegate_env!();
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
-    fn exploratory_start(&self) -> bool {
-        self.inner.exploratory_start()
-    }
+    delegate_env!(observation_space, exploratory_start);
     /// [`StartAfterSpent::start`]. Where it fails (the task policy never spends its budget, or
     /// its action is refused) the observation is zeros and the next `step` returns the error.
     fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
