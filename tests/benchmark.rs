@@ -136,3 +136,28 @@ fn the_v1_benchmark_holds_its_protocol_and_every_file_it_names_exists() {
     assert!(!ok && err.contains("≥ 100 episodes per cell over ≥ 3 seeds"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The committed leaderboard is what `offsafe report` makes of its own cells, byte for byte.
+#[test]
+fn the_committed_leaderboard_regenerates_from_its_cells() {
+    let board = Path::new("results/leaderboard");
+    let dir = fresh_dir("committed");
+    let (ok, _, err) = offsafe(&["report", board.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let mut compared = 0;
+    for entry in std::fs::read_dir(board).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "md" || e == "csv" || e == "svg") {
+            let name = path.file_name().unwrap();
+            assert_eq!(
+                std::fs::read(&path).unwrap(),
+                std::fs::read(dir.join(name)).unwrap(),
+                "{} differs from what its cells give: run offsafe report results/leaderboard --out results/leaderboard",
+                path.display()
+            );
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 4 * 3, "a markdown, CSV and SVG per track");
+    let _ = std::fs::remove_dir_all(&dir);
+}
