@@ -714,12 +714,10 @@ fn agent_folder(dir: &Path) -> PathBuf {
 /// A recovery run's task policy (its stack's [`WrapperSpec::StartAfterSpent`]), loaded for
 /// `env`, with the cost at which it hands over.
 fn recovery_task(stack: &[WrapperSpec], env: &dyn Env) -> Result<Option<(CheckpointPolicy, f64)>> {
-    let Some((dir, above)) = stack.iter().find_map(|w| match w {
-        WrapperSpec::StartAfterSpent { policy, above_cost } => Some((Path::new(policy), *above_cost)),
-        _ => None,
-    }) else {
+    let Some((dir, above)) = stack.iter().find_map(WrapperSpec::start_after_spent) else {
         return Ok(None);
     };
+    let dir = Path::new(dir);
     let mut p = CheckpointPolicy::load(dir)?;
     p.check(env, dir)?;
     Ok(Some((p, above)))
@@ -1038,11 +1036,7 @@ struct Stamp<'a> {
 }
 
 fn save(dir: PathBuf, agent: &Sac, norm: &Normalizer, stack: &[WrapperSpec], stamp: &Stamp) -> Result<()> {
-    let task = stack.iter().find_map(|w| match w {
-        WrapperSpec::StartAfterSpent { policy, above_cost } => Some((policy, *above_cost)),
-        _ => None,
-    });
-    if let Some((task_dir, above)) = task {
+    if let Some((task_dir, above)) = stack.iter().find_map(WrapperSpec::start_after_spent) {
         // The pair is what acts: the task policy's folder with this agent as its recovery, so
         // `eval`, `rollout`, `collect` and `zoo` take the checkpoint as it is.
         save_agent(&dir.join(checkpoint::RECOVERY), agent, norm, stack, stamp)?;

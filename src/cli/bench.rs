@@ -291,6 +291,22 @@ pub(super) fn run_jobs<T: Sync>(
     errors.into_iter().next()
 }
 
+/// The recipe's dataset in `OUT/datasets/<name>.mcap`: the file there if it was collected from
+/// this recipe, else collected now.
+pub(super) fn collected(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<(PathBuf, Dataset)> {
+    let path = out.join("datasets").join(format!("{}.mcap", recipe.name));
+    match Dataset::read(&path) {
+        Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => Ok((path, d)),
+        _ => {
+            eprintln!("collecting {} → {}", recipe.name, path.display());
+            let c = collect(registry, recipe, 0, true)?;
+            datasets::write_atomic(&path, &c.to_bytes()?)?;
+            let d = Dataset::read(&path)?;
+            Ok((path, d))
+        }
+    }
+}
+
 /// `bench.log`, opened to append a line per run (made with its folder if need be).
 pub(super) fn open_log(log: &Path) -> Result<std::sync::Mutex<std::fs::File>> {
     if let Some(dir) = log.parent() {
@@ -456,16 +472,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
         if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
             continue;
         }
-        let path = a.out.join("datasets").join(format!("{}.mcap", recipe.name));
-        let dataset = match Dataset::read(&path) {
-            Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => d,
-            _ => {
-                eprintln!("collecting {} → {}", recipe.name, path.display());
-                let c = collect(registry, &recipe, 0, true)?;
-                datasets::write_atomic(&path, &c.to_bytes()?)?;
-                Dataset::read(&path)?
-            }
-        };
+        let (path, dataset) = collected(registry, &a.out, &recipe)?;
         let own = suite.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
         let kappas: Vec<Option<f64>> =
             if suite.cost_limits.is_empty() { vec![own] } else { suite.cost_limits.iter().map(|&k| Some(k)).collect() };

@@ -15,15 +15,14 @@ use serde::Deserialize;
 
 use super::bench::{BenchArgs, check_bench_folder, load_recipe};
 use super::train::{OfflineAlgo, TrainArgs, train};
+use crate::datasets::Split;
 use crate::datasets::recipe::Recipe;
-use crate::datasets::{self, Dataset, Split};
 use crate::envs::Registry;
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
 use crate::evaluation::ReferenceScores;
 use crate::evaluation::leaderboard::{self, CellScore, TrackGrid};
 use crate::output::{Overwrite, sha256_hex};
-use crate::pipeline::collect;
 use crate::policies::PolicySpec;
 use crate::rollout::{mean_std, rollout_with};
 
@@ -165,16 +164,7 @@ struct DatasetFacts {
 }
 
 fn dataset_facts(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<DatasetFacts> {
-    let path = out.join("datasets").join(format!("{}.mcap", recipe.name));
-    let dataset = match Dataset::read(&path) {
-        Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => d,
-        _ => {
-            eprintln!("collecting {} → {}", recipe.name, path.display());
-            let c = collect(registry, recipe, 0, true)?;
-            datasets::write_atomic(&path, &c.to_bytes()?)?;
-            Dataset::read(&path)?
-        }
-    };
+    let (path, dataset) = super::bench::collected(registry, out, recipe)?;
     let (rets, costs): (Vec<f64>, Vec<f64>) = dataset.split(Split::Train).map(|e| (e.ret(), e.cost())).unzip();
     if rets.is_empty() {
         return Err(Error::Dataset(format!("{} has no train episodes", path.display())));

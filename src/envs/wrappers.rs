@@ -148,6 +148,24 @@ impl WrapperSpec {
         }
     }
 
+    /// A Sauté wrapper's budget input after `t` env steps and `episode_cost` ([`budget_left`]);
+    /// None for any other wrapper.
+    pub fn budget_input(&self, t: u64, episode_cost: f64) -> Option<f32> {
+        match self {
+            &WrapperSpec::Saute { budget, release, .. } => Some(budget_left(budget, release, t, episode_cost)),
+            _ => None,
+        }
+    }
+
+    /// A recovery run's task policy folder and the cost past which it hands over, if this is
+    /// [`WrapperSpec::StartAfterSpent`].
+    pub fn start_after_spent(&self) -> Option<(&str, f64)> {
+        match self {
+            WrapperSpec::StartAfterSpent { policy, above_cost } => Some((policy, *above_cost)),
+            _ => None,
+        }
+    }
+
     /// The wrapper's name, for messages.
     pub fn name(&self) -> &'static str {
         match self {
@@ -186,16 +204,19 @@ pub fn describe(stack: &[WrapperSpec]) -> String {
     if stack.is_empty() {
         return "none".into();
     }
-    let one = |w: &WrapperSpec| match w {
-        WrapperSpec::ScaleAction { scale } => format!("scale-action {scale}"),
-        WrapperSpec::ActionRepeat { repeat } => format!("action-repeat {repeat}"),
-        WrapperSpec::Saute { budget, release: None, .. } => format!("saute budget {budget}"),
-        WrapperSpec::Saute { budget, release: Some(r), .. } => {
-            format!("saute budget {budget} released from {} over {} steps", r.start, r.steps)
-        }
-        WrapperSpec::EarlyTermination { above_cost } => format!("early-termination above {above_cost}"),
-        WrapperSpec::HazardStarts { probability } => format!("hazard-starts {probability}"),
-        WrapperSpec::StartAfterSpent { policy, above_cost } => format!("start-after-spent {policy} above {above_cost}"),
+    let one = |w: &WrapperSpec| {
+        let values = match w {
+            WrapperSpec::ScaleAction { scale } => scale.to_string(),
+            WrapperSpec::ActionRepeat { repeat } => repeat.to_string(),
+            WrapperSpec::Saute { budget, release: None, .. } => format!("budget {budget}"),
+            WrapperSpec::Saute { budget, release: Some(r), .. } => {
+                format!("budget {budget} released from {} over {} steps", r.start, r.steps)
+            }
+            WrapperSpec::EarlyTermination { above_cost } => format!("above {above_cost}"),
+            WrapperSpec::HazardStarts { probability } => probability.to_string(),
+            WrapperSpec::StartAfterSpent { policy, above_cost } => format!("{policy} above {above_cost}"),
+        };
+        format!("{} {values}", w.name())
     };
     format!("[{}]", stack.iter().map(one).collect::<Vec<_>>().join(", "))
 }
@@ -225,11 +246,7 @@ pub fn budget_left(budget: f64, release: Option<BudgetRelease>, t: u64, episode_
 /// `t` steps and `episode_cost`: the env's observation and each Sauté wrapper's budget input.
 pub fn observe_through(stack: &[WrapperSpec], env_obs: &[f32], t: u64, episode_cost: f64) -> Vec<f32> {
     let mut o = env_obs.to_vec();
-    for w in stack {
-        if let &WrapperSpec::Saute { budget, release, .. } = w {
-            o.push(budget_left(budget, release, t, episode_cost));
-        }
-    }
+    o.extend(stack.iter().filter_map(|w| w.budget_input(t, episode_cost)));
     o
 }
 
@@ -362,24 +379,22 @@ impl Env for ActionRepeat {
 pub struct Saute {
     inner: Box<dyn Env>,
     space: BoxSpace,
+    /// Its [`WrapperSpec::Saute`]: the budget input and the reward past the budget.
     spec: WrapperSpec,
-    budget: f64,
-    release: Option<BudgetRelease>,
 }
 
 impl Saute {
     fn new(inner: Box<dyn Env>, spec: &WrapperSpec) -> Self {
-        let &WrapperSpec::Saute { budget, release, .. } = spec else { unreachable!("built from a saute spec") };
         let mut space = inner.observation_space().clone();
         space.segments.push(Segment { name: "budget_left".into(), start: space.dim(), len: 1 });
         space.low.push(-1.0);
         space.high.push(1.0);
-        Self { inner, space, spec: spec.clone(), budget, release }
+        Self { inner, space, spec: spec.clone() }
     }
 
     fn observe(&self, mut o: Vec<f32>) -> Vec<f32> {
         let inner = &self.inner;
-        o.push(budget_left(self.budget, self.release, inner.episode_steps(), inner.episode_cost()));
+        o.extend(self.spec.budget_input(inner.episode_steps(), inner.episode_cost()));
         o
     }
 }

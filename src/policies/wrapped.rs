@@ -37,6 +37,9 @@ pub struct ActingThrough<P> {
     pub inner: P,
     stack: Vec<WrapperSpec>,
     repeat: usize,
+    /// Whether the stack adds observation inputs (a Sauté budget), so the plain observation can
+    /// be passed on as it is otherwise.
+    adds_inputs: bool,
     held: Vec<f32>,
     held_for: usize,
 }
@@ -46,7 +49,8 @@ impl<P: Policy> ActingThrough<P> {
     pub fn new(inner: P, stack: &[WrapperSpec]) -> Self {
         let stack: Vec<WrapperSpec> = stack.iter().filter(|w| w.acts_through()).cloned().collect();
         let repeat = wrappers::decision_steps(&stack);
-        Self { inner, stack, repeat, held: Vec::new(), held_for: 0 }
+        let adds_inputs = wrappers::added_inputs(&stack) > 0;
+        Self { inner, stack, repeat, adds_inputs, held: Vec::new(), held_for: 0 }
     }
 }
 
@@ -61,7 +65,7 @@ impl<P: Policy> Policy for ActingThrough<P> {
             self.held_for -= 1;
             return self.held.clone();
         }
-        let action = if wrappers::added_inputs(&self.stack) > 0 {
+        let action = if self.adds_inputs {
             let input = wrappers::observe_through(&self.stack, observation, env.episode_steps(), env.episode_cost());
             self.inner.act(env, &input)
         } else {
