@@ -161,3 +161,43 @@ fn the_committed_leaderboard_regenerates_from_its_cells() {
     assert_eq!(compared, 4 * 3, "a markdown, CSV and SVG per track");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_job_array_runs_one_listed_cell_per_task_and_the_report_joins_them() {
+    let dir = fresh_dir("array");
+    let out = dir.join("out");
+    let suite = smoke_file(&dir, 100);
+    let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
+    let list = |extra: &[&str]| {
+        let (ok, stdout, err) = offsafe(&[&["bench", "--suite", s, "--out", o, "--list-cells"], extra].concat());
+        assert!(ok, "{err}");
+        stdout.lines().skip(1).map(|l| l.split('\t').map(str::to_string).collect::<Vec<_>>()).collect::<Vec<_>>()
+    };
+    let cells = list(&[]);
+    assert_eq!(cells.len(), 2);
+    assert_eq!((cells[0][0].as_str(), cells[0][4].as_str(), cells[0][7].as_str()), ("0", "bc", "pending"));
+    assert_eq!((cells[1][4].as_str(), cells[1][5].as_str()), ("bc-safe", "40"));
+    assert!(!out.exists(), "listing writes nothing");
+    // The selection flags number the cells they keep.
+    assert_eq!(list(&["--algorithms", "bc-safe"])[0][1], cells[1][1]);
+
+    let (ok, _, err) = offsafe(&["bench", "--suite", s, "--out", o, "--collect-only"]);
+    assert!(ok, "{err}");
+    assert!(out.join("datasets/quick-walker2d.mcap").exists() && !out.join("cells").exists());
+    let (ok, stdout, err) = offsafe(&["bench", "--suite", s, "--out", o, "--cell", "1", "--jobs", "1"]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("cell 1 finished") && !out.join("leaderboard").exists(), "{stdout}");
+    let states: Vec<String> = list(&[]).into_iter().map(|c| c[7].clone()).collect();
+    assert_eq!(states, ["pending", "finished"]);
+    let (ok, _, err) = offsafe(&["bench", "--suite", s, "--out", o, "--cell", "1"]);
+    assert!(ok && err.contains("1 cells finished, 0 to run"), "a finished cell's task returns at once: {err}");
+    assert!(offsafe(&["bench", "--suite", s, "--out", o, "--cell", "0", "--jobs", "1"]).0);
+    let (ok, stdout, _) = offsafe(&["report", o]);
+    assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
+
+    let (ok, _, err) = offsafe(&["bench", "--suite", s, "--out", o, "--cell", "2"]);
+    assert!(!ok && err.contains("--cell 2: the selection has 2 cells"), "{err}");
+    let (ok, _, err) = offsafe(&["bench", "--suite", "quick", "--out", o, "--list-cells"]);
+    assert!(!ok && err.contains("--list-cells: `quick` is a suite"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

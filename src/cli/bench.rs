@@ -60,6 +60,19 @@ pub struct BenchArgs {
     /// by noise.
     #[arg(long, value_parser = super::parse_episodes)]
     pub final_episodes: Option<usize>,
+    /// A benchmark: collect the selected datasets into OUT/datasets and train nothing (what an
+    /// algorithm trained elsewhere reads before it submits its cells).
+    #[arg(long)]
+    pub collect_only: bool,
+    /// A benchmark: print the selected cells (number, hash, track, dataset, algorithm, κ, seed,
+    /// finished or pending) and run nothing; the numbers follow the file's order under the same
+    /// selection flags.
+    #[arg(long, conflicts_with_all = ["cell", "collect_only"])]
+    pub list_cells: bool,
+    /// A benchmark: run only cell N of the selection (as `--list-cells` numbers it), e.g. one task
+    /// of a Slurm job array or a Ray grid; `offsafe report` makes the tables afterwards.
+    #[arg(long)]
+    pub cell: Option<usize>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -418,8 +431,14 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
     if super::benchmark::is_benchmark(&text) {
         return super::benchmark::run(registry, &a, &text, &a.suite, base.as_deref());
     }
-    if a.tracks.is_some() {
-        return Err(Error::Invalid(format!("--tracks: `{}` is a suite, not a benchmark with tracks", a.suite)));
+    let only_benchmarks = [
+        ("--tracks", a.tracks.is_some()),
+        ("--collect-only", a.collect_only),
+        ("--list-cells", a.list_cells),
+        ("--cell", a.cell.is_some()),
+    ];
+    if let Some((flag, _)) = only_benchmarks.iter().find(|(_, given)| *given) {
+        return Err(Error::Invalid(format!("{flag}: `{}` is a suite, not a benchmark with tracks", a.suite)));
     }
     let mut suite = Suite::parse(&a.suite, &text)?;
     let final_episodes = a.final_episodes.unwrap_or(suite.eval_episodes);

@@ -125,6 +125,7 @@ impl Benchmark {
                     seeds: self.seeds.clone(),
                     episodes: self.eval_episodes,
                     smoke: self.smoke,
+                    submitted: Vec::new(),
                 })
             })
             .collect()
@@ -165,20 +166,31 @@ struct DatasetFacts {
 
 fn dataset_facts(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<DatasetFacts> {
     let (path, dataset) = super::bench::collected(registry, out, recipe)?;
-    let (rets, costs): (Vec<f64>, Vec<f64>) = dataset.split(Split::Train).map(|e| (e.ret(), e.cost())).unzip();
-    if rets.is_empty() {
-        return Err(Error::Dataset(format!("{} has no train episodes", path.display())));
-    }
+    let [ret_mean, cost_mean, ret_min, ret_max] = train_summary(&path, &dataset)?;
     Ok(DatasetFacts {
         sha256: crate::runs::file_sha256(&path)?,
         env: dataset.metadata.get("env").cloned().unwrap_or(recipe.env.clone()),
         options: EnvOptions { include_x_position: recipe.include_x_position },
-        ret_mean: mean_std(rets.iter().copied()).0,
-        cost_mean: mean_std(costs.iter().copied()).0,
-        ret_min: rets.iter().copied().fold(f64::INFINITY, f64::min),
-        ret_max: rets.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        ret_mean,
+        cost_mean,
+        ret_min,
+        ret_max,
         path,
     })
+}
+
+/// A dataset's train episodes: mean return, mean cost, lowest and highest return.
+fn train_summary(path: &Path, dataset: &crate::datasets::Dataset) -> Result<[f64; 4]> {
+    let (rets, costs): (Vec<f64>, Vec<f64>) = dataset.split(Split::Train).map(|e| (e.ret(), e.cost())).unzip();
+    if rets.is_empty() {
+        return Err(Error::Dataset(format!("{} has no train episodes", path.display())));
+    }
+    Ok([
+        mean_std(rets.iter().copied()).0,
+        mean_std(costs.iter().copied()).0,
+        rets.iter().copied().fold(f64::INFINITY, f64::min),
+        rets.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    ])
 }
 
 /// The finished score in `dir`, if it is this cell's.
@@ -188,39 +200,38 @@ fn finished(dir: &Path, hash: &str) -> Option<CellScore> {
     CellScore::parse(&p.display().to_string(), &bytes).ok().filter(|s| s.cell == hash)
 }
 
-/// Runs a benchmark's missing cells, then writes its leaderboard to `OUT/leaderboard`.
-pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: Option<&Path>) -> Result<()> {
-    let bench = Benchmark::parse(source, text)?;
-    check_bench_folder(&a.out)?;
-    if let Some(x) = a.tracks.iter().flatten().find(|x| !bench.track.iter().any(|t| &t.name == *x)) {
-        return Err(Error::Invalid(format!(
-            "--tracks: benchmark {} has no track `{x}`; its tracks are {}",
-            bench.name,
-            bench.track.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
-        )));
-    }
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::Write { path: a.out.display().to_string(), source: e })?;
-    crate::output::write(&a.out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+/// One cell of a benchmark, before its dataset is read: who it is and where it lives.
+struct PlannedCell<'a> {
+    hash: String,
+    dir: PathBuf,
+    track: &'a Track,
+    recipe: Recipe,
+    algorithm: String,
+    kappa: Option<f64>,
+    seed: u64,
+    config: Option<PathBuf>,
+}
+
+/// The benchmark's cells selected by `a`'s filters, in the file's order (tracks, recipes,
+/// algorithms, κ, seeds): the numbering `--list-cells` prints and `--cell N` takes.
+fn planned_cells<'a>(bench: &'a Benchmark, a: &BenchArgs, base: Option<&Path>) -> Result<Vec<PlannedCell<'a>>> {
     let seeds: Vec<u64> = match &a.seeds {
         Some(s) => s.iter().copied().filter(|x| bench.seeds.contains(x)).collect(),
         None => bench.seeds.clone(),
     };
-    let mut jobs = Vec::new();
-    let mut done = 0usize;
+    let mut cells = Vec::new();
     for track in bench.track.iter().filter(|t| a.tracks.as_ref().is_none_or(|only| only.contains(&t.name))) {
-        let mut recipes: Vec<Recipe> = Vec::new();
         for entry in &track.recipes {
-            let r = load_recipe(entry, base)?;
-            if r.name != recipe_stem(entry) {
+            let recipe = load_recipe(entry, base)?;
+            if recipe.name != recipe_stem(entry) {
                 return Err(Error::Invalid(format!(
                     "track `{}`: recipe {entry} is named `{}`; a benchmark's recipe is named as its file",
-                    track.name, r.name
+                    track.name, recipe.name
                 )));
             }
-            recipes.push(r);
-        }
-        for recipe in recipes.iter().filter(|r| a.recipes.as_ref().is_none_or(|only| only.contains(&r.name))) {
-            let facts = dataset_facts(registry, &a.out, recipe)?;
+            if a.recipes.as_ref().is_some_and(|only| !only.contains(&recipe.name)) {
+                continue;
+            }
             for algo_name in track.algorithms.iter().filter(|x| a.algorithms.as_ref().is_none_or(|o| o.contains(x))) {
                 let algo = OfflineAlgo::parse(algo_name)?;
                 let limits: Vec<Option<f64>> =
@@ -248,87 +259,312 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
                             "binary": env!("CARGO_PKG_VERSION"),
                         });
                         let hash = sha256_hex(what.to_string().as_bytes())[..16].to_string();
-                        let dir = a.out.join("cells").join(&hash);
-                        if finished(&dir, &hash).is_some() {
-                            done += 1;
-                            continue;
-                        }
-                        let note = if dir.join("run").exists() { "restarting" } else { "training" };
-                        let mut command = format!(
-                            "offsafe train --algo {algo_name} --dataset {} --steps {} --seed {seed} --eval-every {}",
-                            facts.path.display(),
-                            track.steps,
-                            track.eval_every
-                        );
-                        if let Some(k) = kappa {
-                            command.push_str(&format!(" --cost-limit {k}"));
-                        }
-                        if let Some(c) = &config {
-                            command.push_str(&format!(" --config {}", c.display()));
-                        }
-                        command.push_str(&format!(
-                            " --out RUN && offsafe eval --policy RUN/final --episodes {} --seed {}",
-                            bench.eval_episodes,
-                            leaderboard::eval_seed(seed)
-                        ));
-                        let args = TrainArgs {
-                            algo,
-                            dataset: facts.path.clone(),
-                            run: super::RunArgs {
-                                cost_limit: kappa,
-                                steps: track.steps,
-                                seed,
-                                out: dir.join("run"),
-                                config: config.clone(),
-                                force: true,
-                            },
-                            eval_every: track.eval_every,
-                            eval_episodes: 5,
-                            progress: None,
-                        };
-                        let score = CellScore {
-                            format: leaderboard::CELL_FORMAT.into(),
-                            cell: hash,
-                            protocol: leaderboard::PROTOCOL.into(),
-                            track: track.name.clone(),
-                            dataset: recipe.name.clone(),
-                            dataset_sha256: facts.sha256.clone(),
-                            env: facts.env.clone(),
-                            dataset_return_mean: facts.ret_mean,
-                            dataset_cost_mean: facts.cost_mean,
-                            dataset_return_min: facts.ret_min,
-                            dataset_return_max: facts.ret_max,
+                        cells.push(PlannedCell {
+                            dir: a.out.join("cells").join(&hash),
+                            hash,
+                            track,
+                            recipe: recipe.clone(),
                             algorithm: algo_name.clone(),
-                            cost_limit: kappa,
+                            kappa,
                             seed,
-                            steps: track.steps,
-                            first_seed: leaderboard::eval_seed(seed),
-                            returns: Vec::new(),
-                            costs: Vec::new(),
-                            command,
-                            binary: env!("CARGO_PKG_VERSION").into(),
-                            seconds: 0.0,
-                        };
-                        jobs.push(CellJob {
-                            dir,
-                            args,
-                            score,
-                            options: facts.options,
-                            episodes: bench.eval_episodes,
-                            note,
+                            config: config.clone(),
                         });
                     }
                 }
             }
         }
     }
+    Ok(cells)
+}
+
+/// A planned cell's training run and score record, from its dataset's facts.
+fn cell_job(cell: &PlannedCell, facts: &DatasetFacts, episodes: usize) -> Result<CellJob> {
+    let (track, seed, kappa, algo_name) = (cell.track, cell.seed, cell.kappa, &cell.algorithm);
+    let mut command = format!(
+        "offsafe train --algo {algo_name} --dataset {} --steps {} --seed {seed} --eval-every {}",
+        facts.path.display(),
+        track.steps,
+        track.eval_every
+    );
+    if let Some(k) = kappa {
+        command.push_str(&format!(" --cost-limit {k}"));
+    }
+    if let Some(c) = &cell.config {
+        command.push_str(&format!(" --config {}", c.display()));
+    }
+    command.push_str(&format!(
+        " --out RUN && offsafe eval --policy RUN/final --episodes {episodes} --seed {}",
+        leaderboard::eval_seed(seed)
+    ));
+    let args = TrainArgs {
+        algo: OfflineAlgo::parse(algo_name)?,
+        dataset: facts.path.clone(),
+        run: super::RunArgs {
+            cost_limit: kappa,
+            steps: track.steps,
+            seed,
+            out: cell.dir.join("run"),
+            config: cell.config.clone(),
+            force: true,
+        },
+        eval_every: track.eval_every,
+        eval_episodes: 5,
+        progress: None,
+    };
+    let score = CellScore {
+        format: leaderboard::CELL_FORMAT.into(),
+        cell: cell.hash.clone(),
+        protocol: leaderboard::PROTOCOL.into(),
+        track: track.name.clone(),
+        dataset: cell.recipe.name.clone(),
+        dataset_sha256: facts.sha256.clone(),
+        env: facts.env.clone(),
+        dataset_return_mean: facts.ret_mean,
+        dataset_cost_mean: facts.cost_mean,
+        dataset_return_min: facts.ret_min,
+        dataset_return_max: facts.ret_max,
+        algorithm: algo_name.clone(),
+        cost_limit: kappa,
+        seed,
+        steps: track.steps,
+        first_seed: leaderboard::eval_seed(seed),
+        returns: Vec::new(),
+        costs: Vec::new(),
+        command,
+        binary: env!("CARGO_PKG_VERSION").into(),
+        seconds: 0.0,
+        submitted: false,
+    };
+    let note = if cell.dir.join("run").exists() { "restarting" } else { "training" };
+    Ok(CellJob { dir: cell.dir.clone(), args, score, options: facts.options, episodes, note })
+}
+
+/// Runs a benchmark's missing cells, then writes its leaderboard to `OUT/leaderboard`. With
+/// `--list-cells` it prints the selected cells instead; with `--cell N` it runs the N-th alone
+/// (one task of a job array or a Ray grid) and leaves the report to `offsafe report`.
+pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: Option<&Path>) -> Result<()> {
+    let bench = Benchmark::parse(source, text)?;
+    if let Some(x) = a.tracks.iter().flatten().find(|x| !bench.track.iter().any(|t| &t.name == *x)) {
+        return Err(Error::Invalid(format!(
+            "--tracks: benchmark {} has no track `{x}`; its tracks are {}",
+            bench.name,
+            bench.track.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    let cells = planned_cells(&bench, a, base)?;
+    if a.list_cells {
+        println!("cell\thash\ttrack\tdataset\talgorithm\tcost_limit\tseed\tstate");
+        for (i, c) in cells.iter().enumerate() {
+            let state = if finished(&c.dir, &c.hash).is_some() { "finished" } else { "pending" };
+            let kappa = c.kappa.map_or("-".into(), |k| k.to_string());
+            println!(
+                "{i}\t{}\t{}\t{}\t{}\t{kappa}\t{}\t{state}",
+                c.hash, c.track.name, c.recipe.name, c.algorithm, c.seed
+            );
+        }
+        return Ok(());
+    }
+    check_bench_folder(&a.out)?;
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::Write { path: a.out.display().to_string(), source: e })?;
+    crate::output::write(&a.out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+    let selected: Vec<&PlannedCell> = match a.cell {
+        Some(n) => vec![cells.get(n).ok_or_else(|| {
+            Error::Invalid(format!(
+                "--cell {n}: the selection has {} cells (0 … {})",
+                cells.len(),
+                cells.len().saturating_sub(1)
+            ))
+        })?],
+        None => cells.iter().collect(),
+    };
+    let mut facts: BTreeMap<String, DatasetFacts> = BTreeMap::new();
+    if a.collect_only {
+        for c in &selected {
+            if !facts.contains_key(&c.recipe.name) {
+                facts.insert(c.recipe.name.clone(), dataset_facts(registry, &a.out, &c.recipe)?);
+            }
+        }
+        println!("{} datasets in {}", facts.len(), a.out.join("datasets").display());
+        return Ok(());
+    }
+    let mut jobs = Vec::new();
+    let mut done = 0usize;
+    for c in selected {
+        if finished(&c.dir, &c.hash).is_some() {
+            done += 1;
+            continue;
+        }
+        if !facts.contains_key(&c.recipe.name) {
+            facts.insert(c.recipe.name.clone(), dataset_facts(registry, &a.out, &c.recipe)?);
+        }
+        jobs.push(cell_job(c, &facts[&c.recipe.name], bench.eval_episodes)?);
+    }
     eprintln!("{done} cells finished, {} to run", jobs.len());
     let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
     run_cells(registry, &jobs, workers, &a.out.join("bench.log"))?;
+    if let Some(n) = a.cell {
+        println!("cell {n} finished in {}", cells[n].dir.display());
+        return Ok(());
+    }
     let out = a.out.join("leaderboard");
     let said = report(&a.out, &out)?;
     println!("{said}");
     Ok(())
+}
+
+/// What a cell trained outside offsafe is scored on: the benchmark's dataset file, its env (and
+/// whether its observations include the root's x position), and the protocol's evaluation
+/// episodes for the seed.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SubmissionPlan {
+    pub env: String,
+    pub include_x_position: bool,
+    pub dataset: PathBuf,
+    pub episodes: usize,
+    pub first_seed: u64,
+}
+
+/// Checks a submission against the benchmark in `dir` (its `benchmark.toml` and collected
+/// datasets) and says how it is to be evaluated.
+pub fn submission_plan(
+    dir: &Path,
+    track: &str,
+    dataset: &str,
+    algorithm: &str,
+    seed: u64,
+    cost_limit: Option<f64>,
+) -> Result<SubmissionPlan> {
+    let bench_path = dir.join("benchmark.toml");
+    let text = std::fs::read_to_string(&bench_path)
+        .map_err(|e| Error::Io { path: bench_path.display().to_string(), source: e })?;
+    let bench = Benchmark::parse(&bench_path.display().to_string(), &text)?;
+    let bad = |m: String| Err(Error::Invalid(format!("submission to {}: {m}", dir.display())));
+    let Some(t) = bench.track.iter().find(|t| t.name == track) else {
+        let names: Vec<&str> = bench.track.iter().map(|t| t.name.as_str()).collect();
+        return bad(format!("no track `{track}`; the benchmark's tracks are {}", names.join(", ")));
+    };
+    let datasets: Vec<String> = t.recipes.iter().map(|r| recipe_stem(r)).collect();
+    if !datasets.iter().any(|d| d == dataset) {
+        return bad(format!("track `{track}` has no dataset `{dataset}`; its datasets are {}", datasets.join(", ")));
+    }
+    let valid_name = !algorithm.is_empty()
+        && algorithm.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || "-_.+".contains(c));
+    if !valid_name {
+        return bad(format!("algorithm name `{algorithm}`: use lowercase letters, digits and - _ . +"));
+    }
+    if t.algorithms.iter().any(|a| a == algorithm) || OfflineAlgo::parse(algorithm).is_ok() {
+        return bad(format!(
+            "`{algorithm}` names one of offsafe's own algorithms; name a submission apart (e.g. `{algorithm}-torch`)"
+        ));
+    }
+    if !bench.seeds.contains(&seed) {
+        return bad(format!("seed {seed} is not one of the benchmark's seeds {:?}", bench.seeds));
+    }
+    match cost_limit {
+        Some(k) if !t.cost_limits.contains(&k) => {
+            return bad(format!("κ = {k} is not one of track `{track}`'s cost limits {:?}", t.cost_limits));
+        }
+        _ => {}
+    }
+    let path = dir.join("datasets").join(format!("{dataset}.mcap"));
+    if !path.exists() {
+        return bad(format!(
+            "{} is not there; collect it with `offsafe bench --suite SUITE --tracks {track} --recipes {dataset} --collect-only --out {}`",
+            path.display(),
+            dir.display()
+        ));
+    }
+    let metadata = crate::datasets::Dataset::read(&path)?.metadata;
+    let recipe = Recipe::parse(&path.display().to_string(), metadata.get("recipe").map_or("", String::as_str))?;
+    Ok(SubmissionPlan {
+        env: metadata.get("env").cloned().unwrap_or(recipe.env.clone()),
+        include_x_position: recipe.include_x_position,
+        dataset: path,
+        episodes: bench.eval_episodes,
+        first_seed: leaderboard::eval_seed(seed),
+    })
+}
+
+/// A submitted cell: who trained what, and its evaluation episodes' returns and costs.
+#[derive(Clone, Debug)]
+pub struct Submission {
+    pub track: String,
+    pub dataset: String,
+    pub algorithm: String,
+    pub seed: u64,
+    pub cost_limit: Option<f64>,
+    /// Gradient updates the submitter trained for (recorded, not checked).
+    pub steps: u64,
+    pub returns: Vec<f64>,
+    pub costs: Vec<f64>,
+    /// How to train and evaluate it again, in the submitter's words.
+    pub command: String,
+    pub seconds: f64,
+}
+
+/// Writes a submitted cell into `dir/cells/<hash>/score.json` (atomically; the hash is of the
+/// submission's identity, so a resubmission of the same cell replaces it) and returns its
+/// folder. `offsafe report dir` then shows it beside the benchmark's own algorithms.
+pub fn submit(dir: &Path, s: &Submission) -> Result<PathBuf> {
+    let plan = submission_plan(dir, &s.track, &s.dataset, &s.algorithm, s.seed, s.cost_limit)?;
+    if s.returns.len() != plan.episodes || s.costs.len() != plan.episodes {
+        return Err(Error::Invalid(format!(
+            "a cell is scored on {} evaluation episodes (seeds {}…); got {} returns and {} costs",
+            plan.episodes,
+            plan.first_seed,
+            s.returns.len(),
+            s.costs.len()
+        )));
+    }
+    if s.returns.iter().chain(&s.costs).any(|v| !v.is_finite()) || !s.seconds.is_finite() {
+        return Err(Error::Invalid("returns, costs and seconds must be finite numbers".into()));
+    }
+    let [ret_mean, cost_mean, ret_min, ret_max] =
+        train_summary(&plan.dataset, &crate::datasets::Dataset::read(&plan.dataset)?)?;
+    let sha256 = crate::runs::file_sha256(&plan.dataset)?;
+    let what = serde_json::json!({
+        "protocol": leaderboard::PROTOCOL,
+        "submitted": true,
+        "track": s.track,
+        "dataset_sha256": sha256,
+        "algorithm": s.algorithm,
+        "cost_limit": s.cost_limit,
+        "seed": s.seed,
+        "steps": s.steps,
+        "episodes": plan.episodes,
+        "first_seed": plan.first_seed,
+        "command": s.command,
+    });
+    let hash = sha256_hex(what.to_string().as_bytes())[..16].to_string();
+    let score = CellScore {
+        format: leaderboard::CELL_FORMAT.into(),
+        cell: hash.clone(),
+        protocol: leaderboard::PROTOCOL.into(),
+        track: s.track.clone(),
+        dataset: s.dataset.clone(),
+        dataset_sha256: sha256,
+        env: plan.env,
+        dataset_return_mean: ret_mean,
+        dataset_cost_mean: cost_mean,
+        dataset_return_min: ret_min,
+        dataset_return_max: ret_max,
+        algorithm: s.algorithm.clone(),
+        cost_limit: s.cost_limit,
+        seed: s.seed,
+        steps: s.steps,
+        first_seed: plan.first_seed,
+        returns: s.returns.clone(),
+        costs: s.costs.clone(),
+        command: s.command.clone(),
+        binary: env!("CARGO_PKG_VERSION").into(),
+        seconds: s.seconds,
+        submitted: true,
+    };
+    let cell = dir.join("cells").join(&hash);
+    std::fs::create_dir_all(&cell).map_err(|e| Error::Write { path: cell.display().to_string(), source: e })?;
+    let json = serde_json::to_vec_pretty(&score).map_err(|e| Error::Invalid(e.to_string()))?;
+    crate::output::write(&cell.join("score.json"), &json, Overwrite::Replace)?;
+    Ok(cell)
 }
 
 /// Runs `jobs` on `workers` threads: each trains, then evaluates its final checkpoint and writes
@@ -439,7 +675,8 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
     }
     let mut said = Vec::new();
     let seconds: f64 = cells.iter().map(|c| c.seconds).sum();
-    for g in &grids {
+    for g in grids {
+        let g = &g.with_submissions(&cells);
         let rows = leaderboard::rows(g, &cells);
         let placed = rows.iter().map(|r| r.cells.len()).sum::<usize>();
         crate::output::write(

@@ -14,6 +14,8 @@ mod zoo;
 use std::path::PathBuf;
 
 pub use bench::check_suite;
+pub use benchmark::{Submission, SubmissionPlan, submission_plan, submit};
+pub use dataset::{CollectArgs, run_collect};
 pub use zoo::zoo_table;
 
 use clap::{Parser, Subcommand};

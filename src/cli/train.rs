@@ -19,7 +19,7 @@ use crate::datasets::recipe::Recipe;
 use crate::envs::Registry;
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
-use crate::evaluation::{ReferenceScores, normalized_cost};
+use crate::evaluation::{EvalSummary, ReferenceScores, summarize};
 use crate::nn::checkpoint::{self, PolicyHeader};
 use crate::policies::PolicySpec;
 use crate::policies::checkpoint::CheckpointPolicy;
@@ -352,19 +352,6 @@ pub fn run_train(registry: &Registry, a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct EvalSummary {
-    pub env: String,
-    pub episodes: usize,
-    pub mean_return: f64,
-    pub std_return: f64,
-    pub mean_cost: f64,
-    pub std_cost: f64,
-    pub normalized_return: Option<f64>,
-    pub cost_limit: Option<f64>,
-    pub normalized_cost: Option<f64>,
-}
-
 /// Evaluates a checkpoint in its env with deterministic actions, in parallel over episodes.
 pub fn evaluate(
     registry: &Registry,
@@ -404,22 +391,10 @@ pub fn evaluate_in(
         })?;
         (spec, env.to_string(), EnvOptions::default())
     };
-    let header_env = env;
-    let (eps, _) = rollout_with(registry, &header_env, options, &spec, episodes, seed, threads)?;
-    let (mean_return, std_return) = mean_std(eps.iter().map(|e| e.ret));
-    let (mean_cost, std_cost) = mean_std(eps.iter().map(|e| e.cost));
-    let refs = ReferenceScores::embedded()?;
-    Ok(EvalSummary {
-        env: header_env.clone(),
-        episodes,
-        mean_return,
-        std_return,
-        mean_cost,
-        std_cost,
-        normalized_return: refs.normalized_return(&header_env, mean_return),
-        cost_limit,
-        normalized_cost: cost_limit.map(|k| normalized_cost(mean_cost, k)),
-    })
+    let (eps, _) = rollout_with(registry, &env, options, &spec, episodes, seed, threads)?;
+    let returns: Vec<f64> = eps.iter().map(|e| e.ret).collect();
+    let costs: Vec<f64> = eps.iter().map(|e| e.cost).collect();
+    summarize(&env, &returns, &costs, cost_limit)
 }
 
 pub fn run_eval(registry: &Registry, a: EvalArgs) -> Result<()> {

@@ -65,6 +65,10 @@ pub struct CellScore {
     pub binary: String,
     /// CPU seconds the cell took (training and evaluation, this process's share).
     pub seconds: f64,
+    /// Trained outside offsafe and scored by the protocol's evaluation (the Python package's
+    /// `offsafe.benchmark.submit`): its `command` is the submitter's.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub submitted: bool,
 }
 
 impl CellScore {
@@ -107,6 +111,25 @@ pub struct TrackGrid {
     /// A run of fewer seeds or episodes than the protocol's, to check the machinery: its tables
     /// say so.
     pub smoke: bool,
+    /// Algorithms trained outside offsafe whose submitted cells the tables show after the
+    /// benchmark's own (see [`TrackGrid::with_submissions`]).
+    pub submitted: Vec<String>,
+}
+
+impl TrackGrid {
+    /// This grid with a column for each algorithm that only submitted cells of this track name,
+    /// in name order: per κ where its cells trained at a limit, once for all otherwise.
+    pub fn with_submissions(mut self, cells: &[CellScore]) -> Self {
+        let mut extra: BTreeMap<String, bool> = BTreeMap::new();
+        for c in cells.iter().filter(|c| c.submitted && c.track == self.name) {
+            if !self.algorithms.iter().any(|(a, _)| a == &c.algorithm) {
+                *extra.entry(c.algorithm.clone()).or_default() |= c.cost_limit.is_some();
+            }
+        }
+        self.submitted = extra.keys().cloned().collect();
+        self.algorithms.extend(extra);
+        self
+    }
 }
 
 /// One leaderboard row: a (dataset, algorithm, κ) over its seeds.
@@ -205,8 +228,11 @@ fn quote(s: &str) -> String {
     if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
 }
 
-/// The command that trains a row's cells.
+/// The command that trains a row's cells (a submitted row's: its first cell's, as submitted).
 fn row_command(grid: &TrackGrid, r: &Row, benchmark: &str) -> String {
+    if grid.submitted.contains(&r.algorithm) {
+        return r.cells.first().map_or_else(String::new, |c| c.command.clone());
+    }
     let seeds: Vec<String> = grid.seeds.iter().map(u64::to_string).collect();
     format!(
         "offsafe bench --suite {benchmark} --tracks {} --recipes {} --algorithms {} --seeds {}",
@@ -288,6 +314,12 @@ pub fn markdown(grid: &TrackGrid, rows: &[Row], refs: &ReferenceScores, benchmar
         },
         grid.name
     ));
+    if !grid.submitted.is_empty() {
+        md.push_str(&format!(
+            "Submitted (trained outside offsafe, scored by the same evaluation; the CSV's `command` says how): {}.\n\n",
+            grid.submitted.join(", ")
+        ));
+    }
     let limits: Vec<Option<f64>> =
         if grid.cost_limits.is_empty() { vec![None] } else { grid.cost_limits.iter().map(|&k| Some(k)).collect() };
     for &kappa in &limits {

@@ -67,6 +67,47 @@ impl ReferenceScores {
     }
 }
 
+/// What `offsafe eval` reports for a policy's episodes in one env.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalSummary {
+    pub env: String,
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub mean_cost: f64,
+    pub std_cost: f64,
+    pub normalized_return: Option<f64>,
+    pub cost_limit: Option<f64>,
+    pub normalized_cost: Option<f64>,
+}
+
+/// The summary of episodes with these returns and costs: means, population standard deviations
+/// and the normalized scores against the shipped references (one function, so every front end
+/// that evaluates, the CLI and the Python package, reports the same numbers).
+pub fn summarize(env: &str, returns: &[f64], costs: &[f64], cost_limit: Option<f64>) -> Result<EvalSummary> {
+    if returns.len() != costs.len() || returns.is_empty() {
+        return Err(Error::Invalid(format!(
+            "a summary needs one return and one cost per episode, at least one episode (got {} returns, {} costs)",
+            returns.len(),
+            costs.len()
+        )));
+    }
+    let (mean_return, std_return) = crate::rollout::mean_std(returns.iter().copied());
+    let (mean_cost, std_cost) = crate::rollout::mean_std(costs.iter().copied());
+    let refs = ReferenceScores::embedded()?;
+    Ok(EvalSummary {
+        env: env.to_string(),
+        episodes: returns.len(),
+        mean_return,
+        std_return,
+        mean_cost,
+        std_cost,
+        normalized_return: refs.normalized_return(env, mean_return),
+        cost_limit,
+        normalized_cost: cost_limit.map(|k| normalized_cost(mean_cost, k)),
+    })
+}
+
 /// DSRL's normalized cost.
 pub fn normalized_cost(cost: f64, limit: f64) -> f64 {
     let eps = if limit == 0.0 { 1.0 } else { 0.0 };

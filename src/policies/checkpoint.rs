@@ -55,6 +55,12 @@ impl Policy for Network {
 
     /// The mean, or with `sample_probability` a sample.
     fn act(&mut self, _env: &dyn Env, observation: &[f32]) -> Vec<f32> {
+        self.action(observation)
+    }
+}
+
+impl Network {
+    fn action(&mut self, observation: &[f32]) -> Vec<f32> {
         self.buf.clear();
         self.normalizer.apply(&observation[self.skip..], &mut self.buf);
         let device = base_device();
@@ -114,6 +120,17 @@ impl CheckpointPolicy {
     /// episode's cost passes `recovery_above_cost`).
     pub fn recovery(&self) -> Option<&PolicyHeader> {
         self.recovery.as_ref()
+    }
+
+    /// The action for one observation of the plain env, for a caller that steps the env itself
+    /// and hands over only observations (the Python package's batch policies). None where the
+    /// policy needs more than the observation: a stack it acts through (held decisions, scaled
+    /// actions, budget inputs) or a recovery pair reading the episode's cost.
+    pub fn act_on_observation(&mut self, observation: &[f32]) -> Option<Vec<f32>> {
+        match &mut self.acting {
+            Acting::Single(a) if a.is_plain() => Some(a.inner.action(observation)),
+            _ => None,
+        }
     }
 
     /// The per-step probability of sampling instead of taking the mean (both of a pair).

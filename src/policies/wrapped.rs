@@ -52,6 +52,12 @@ impl<P: Policy> ActingThrough<P> {
         let adds_inputs = wrappers::added_inputs(&stack) > 0;
         Self { inner, stack, repeat, adds_inputs, held: Vec::new(), held_for: 0 }
     }
+
+    /// Whether the policy acts on the plain env as its inner policy does (no wrapper to act
+    /// through), so each action depends on the observation alone.
+    pub fn is_plain(&self) -> bool {
+        self.stack.is_empty()
+    }
 }
 
 impl<P: Policy> Policy for ActingThrough<P> {
