@@ -1,6 +1,7 @@
 //! The offline algorithms' loss pieces on hand-computed cases (spec §6), and every algorithm
 //! running a few hundred updates on a tiny dataset without a non-finite value.
 
+use offsafe::algorithms::bail::{Bail, BailConfig, augmented_returns, envelope_loss, mc_returns, select};
 use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
@@ -233,6 +234,34 @@ fn coptidice_f_is_continuous_and_iql_expectile_weights_sides() {
     assert_eq!(quantile(&[5.0, 1.0, 3.0, 2.0, 4.0], 0.75), 4.0);
 }
 
+#[test]
+fn bail_returns_envelope_loss_and_selection_match_hand_computations() {
+    // Two episodes: [1, 2, 3] then [4]; γ = 0.5.
+    let g = mc_returns(&[1.0, 2.0, 3.0, 4.0], [0..3, 3..4].into_iter(), 0.5);
+    assert_eq!(g, vec![1.0 + 0.5 * 2.0 + 0.25 * 3.0, 2.0 + 0.5 * 3.0, 3.0, 4.0]);
+    // Below the return costs K times more: v = 1 under g = 3 → K·4; v = 5 over g = 3 → 4.
+    assert!(close(envelope_loss(&[1.0, 5.0], &[3.0, 3.0], 10.0), (40.0 + 4.0) / 2.0, 1e-12));
+    // Ratios G/V⁺: 2/4 = 0.5, 3/2 = 1.5, 1/e^(0.5−1) = e^0.5 ≈ 1.65, 0/1 = 0: the top half is 1, 2.
+    assert_eq!(select(&[2.0, 3.0, 1.0, 0.0], &[4.0, 2.0, 0.5, 1.0], 0.5), vec![1, 2]);
+    assert_eq!(select(&[2.0, 3.0], &[4.0, 2.0], 0.0), vec![1], "at least one transition is kept");
+
+    // A time-limit episode is continued by the return of its first-half state nearest its end;
+    // a terminal one is not. In `tiny`, episodes 0–2 end at the time limit, episode 3 terminates.
+    let data = OfflineData::new(&tiny(), false);
+    let plain = mc_returns(&data.rewards, data.episodes(), 0.99);
+    let aug = augmented_returns(&data, 0.99);
+    assert_eq!(&aug[75..100], &plain[75..100]);
+    let od = 2;
+    let end = &data.next_observations[24 * od..25 * od];
+    let dist = |i: usize| -> f64 {
+        data.observations[i * od..(i + 1) * od].iter().zip(end).map(|(a, b)| ((a - b) as f64).powi(2)).sum()
+    };
+    let nearest = (0..13).min_by(|&a, &b| dist(a).total_cmp(&dist(b))).unwrap();
+    for t in 0..25 {
+        assert!(close(aug[t], plain[t] + 0.99f64.powi(25 - t as i32) * plain[nearest], 1e-12), "t = {t}");
+    }
+}
+
 /// A tiny dataset: a 2-D point pushed by 2-D actions toward the origin over 4 episodes of 25
 /// steps; cost 1 while x > 0.5; the last episode ends in a terminal.
 fn tiny() -> Flat {
@@ -330,6 +359,21 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
         (
             "iql",
             Box::new(Iql::new(&data, IqlConfig { hidden: h.clone(), batch_size: 32, ..Default::default() }, 0, 200)),
+        ),
+        (
+            "bail",
+            Box::new(Bail::new(
+                &data,
+                BailConfig {
+                    envelope_hidden: h.clone(),
+                    envelope_batch_size: 32,
+                    envelope_updates: 100,
+                    validate_every: 20,
+                    bc: BcConfig { hidden: h.clone(), batch_size: 32, ..Default::default() },
+                    ..Default::default()
+                },
+                0,
+            )),
         ),
         (
             "bcq-lag",

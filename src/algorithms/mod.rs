@@ -1,7 +1,8 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
-//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL. Offline safe RL: BC-Safe (in
+//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, BAIL. Offline safe RL: BC-Safe (in
 //! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
+pub mod bail;
 pub mod bc;
 pub mod bcq_lag;
 pub mod c_crr;
@@ -68,11 +69,15 @@ const AT_LEAST_ONE: &[&str] = &[
     "eval_every",
     "eval_episodes",
     "initial_states",
+    "envelope_batch_size",
+    "envelope_updates",
+    "validate_every",
+    "patience",
 ];
 /// Learning rates of the policy being trained; every other learning rate may be 0, holding its
 /// network or multiplier fixed (e.g. a critic taken over from a checkpoint, kept as it is).
 const POLICY_LR: &[&str] = &["lr", "actor_lr"];
-const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau"];
+const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau", "keep_fraction"];
 const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile"];
 const POSITIVE: &[&str] = &["max_grad_norm", "actor_max_grad_norm"];
 

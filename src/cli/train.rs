@@ -2,6 +2,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 
+use crate::algorithms::bail::{Bail, BailConfig};
 use crate::algorithms::bc::{self, Bc, BcConfig};
 use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use crate::algorithms::c_crr::{CCrr, CCrrConfig};
@@ -34,6 +35,7 @@ pub enum OfflineAlgo {
     Cql,
     Cpql,
     Iql,
+    Bail,
     BcqLag,
     Cpq,
     Coptidice,
@@ -171,6 +173,20 @@ pub fn build(
         OfflineAlgo::Iql => {
             make(config, flat, |c: &IqlConfig| c.normalize_observations, |d, c| Ok(Iql::new(d, c, seed, steps)))
         }
+        OfflineAlgo::Bail => make(
+            config,
+            flat,
+            |c: &BailConfig| c.bc.normalize_observations,
+            |d, c| {
+                if steps <= c.envelope_updates {
+                    return Err(Error::Invalid(format!(
+                        "bail: {steps} updates leave none for cloning after the envelope's envelope_updates = {}; give more --steps or fewer envelope_updates",
+                        c.envelope_updates
+                    )));
+                }
+                Ok(Bail::new(d, c, seed))
+            },
+        ),
         OfflineAlgo::BcqLag => make(
             config,
             flat,
