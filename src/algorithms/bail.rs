@@ -259,7 +259,7 @@ impl OfflineAlgorithm for Bail {
         self.updates += 1;
         if self.phase == Phase::Envelope {
             let loss = self.envelope_step(data);
-            let checked = self.updates % self.cfg.validate_every.max(1) == 0;
+            let checked = self.updates.is_multiple_of(self.cfg.validate_every.max(1));
             let stop = checked && self.validate(data);
             if stop || self.updates >= self.cfg.envelope_updates {
                 self.start_cloning(data);
