@@ -175,22 +175,26 @@ impl VecEnv {
         let mut last = lock(&self.last);
         let n = envs.len();
         let autoreset = self.autoreset;
-        let outcomes: Vec<offsafe::Result<Outcome>> = self.pool.install(|| {
-            envs.par_iter_mut()
-                .zip(ended.par_iter())
-                .enumerate()
-                .map(|(i, (env, &was_ended))| {
-                    let skip = active.is_some_and(|a| !a[i]);
-                    if skip || (was_ended && !autoreset) {
-                        Ok(Outcome::Idle)
-                    } else if was_ended {
-                        Ok(Outcome::Reset(env.reset(None)))
-                    } else {
-                        env.step(&actions[i * ad..(i + 1) * ad]).map(Outcome::Stepped)
-                    }
-                })
-                .collect()
-        });
+        let one = |i: usize, env: &mut Box<dyn RustEnv>, was_ended: bool| {
+            let skip = active.is_some_and(|a| !a[i]);
+            if skip || (was_ended && !autoreset) {
+                Ok(Outcome::Idle)
+            } else if was_ended {
+                Ok(Outcome::Reset(env.reset(None)))
+            } else {
+                env.step(&actions[i * ad..(i + 1) * ad]).map(Outcome::Stepped)
+            }
+        };
+        // One thread: step on the calling thread (a hand-over to a pool thread costs more than a
+        // navigation step); more: spread the copies over the pool. The copies are independent,
+        // so both give the same results.
+        let outcomes: Vec<offsafe::Result<Outcome>> = if self.pool.current_num_threads() == 1 {
+            envs.iter_mut().zip(ended.iter()).enumerate().map(|(i, (env, &e))| one(i, env, e)).collect()
+        } else {
+            self.pool.install(|| {
+                envs.par_iter_mut().zip(ended.par_iter()).enumerate().map(|(i, (env, &e))| one(i, env, e)).collect()
+            })
+        };
         let mut b = Batch {
             observations: vec![0.0; n * od],
             rewards: vec![0.0; n],
@@ -569,6 +573,63 @@ fn submit_cell(
     Ok(cell.display().to_string())
 }
 
+/// Steps per second of the Rust `VecEnv` alone: `num_envs` copies of `id` stepped `steps`
+/// times with uniform random actions from a seeded generator, ended copies reset, over `threads`
+/// threads (0 = all) — what the Python vector env is measured against (benches/python_speed.py).
+#[pyfunction]
+#[pyo3(signature = (id, num_envs, steps, seed=0, threads=0))]
+fn _rust_vec_env_rate(
+    py: Python<'_>,
+    id: &str,
+    num_envs: usize,
+    steps: usize,
+    seed: u64,
+    threads: usize,
+) -> PyResult<f64> {
+    use rand::{Rng, SeedableRng};
+    let mut venv = offsafe::envs::vector::VecEnv::new(num_envs.max(1), || registry().make(id)).map_err(py_err)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let space = venv.envs[0].action_space().clone();
+    py.detach(|| {
+        pool.install(|| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let seeds: Vec<u64> = (0..venv.len() as u64).map(|i| seed + i).collect();
+            let start = std::time::Instant::now();
+            venv.reset(&seeds);
+            for _ in 0..steps {
+                let actions: Vec<Vec<f32>> = (0..venv.len())
+                    .map(|_| space.low.iter().zip(&space.high).map(|(&l, &h)| rng.random_range(l..h)).collect())
+                    .collect();
+                let results = venv.step(&actions);
+                for (env, r) in venv.envs.iter_mut().zip(results) {
+                    let s = r?;
+                    if s.terminated || s.truncated {
+                        env.reset(None);
+                    }
+                }
+            }
+            Ok((venv.len() * steps) as f64 / start.elapsed().as_secs_f64())
+        })
+    })
+    .map_err(py_err)
+}
+
+/// Seconds the Rust loader takes to read one split of a dataset file into its flat arrays, for
+/// the `load_dataset` comparison of benches/python_speed.py.
+#[pyfunction]
+fn _rust_read_flat_seconds(py: Python<'_>, path: PathBuf) -> PyResult<f64> {
+    py.detach(|| {
+        let start = std::time::Instant::now();
+        let (_, flat) = reader::read_flat(&path, Split::Train)?;
+        std::hint::black_box(flat);
+        Ok(start.elapsed().as_secs_f64())
+    })
+    .map_err(py_err)
+}
+
 /// The shipped reference table (`datasets/reference_scores.toml`) as JSON.
 #[pyfunction]
 fn reference_scores() -> PyResult<String> {
@@ -589,6 +650,8 @@ fn _offsafe(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(reference_scores, m)?)?;
     m.add_function(wrap_pyfunction!(submission_plan, m)?)?;
     m.add_function(wrap_pyfunction!(submit_cell, m)?)?;
+    m.add_function(wrap_pyfunction!(_rust_vec_env_rate, m)?)?;
+    m.add_function(wrap_pyfunction!(_rust_read_flat_seconds, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
