@@ -43,56 +43,41 @@ def _check_seed(seed) -> None:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
 
 
-class _Single:
+class _Single(gymnasium.Env):
     """What both single-env interfaces share: the Rust env, its spaces and seeding."""
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def _build(self, env_id: str, include_x_position: bool = False) -> None:
+    def __init__(self, env_id: str, render_mode: str | None = None, include_x_position: bool = False):
+        if render_mode is not None:
+            raise ValueError("offsafe envs do not render")
         self._env = _offsafe.Env(env_id, include_x_position)
         self.offsafe_spec = self._env.spec()
         self.observation_space, self.action_space = _spaces(self.offsafe_spec)
         self.render_mode = None
 
-    def _reset(self, seed: int | None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         # gymnasium.Env.reset seeds `np_random`; the simulation draws from its own generator,
         # reseeded by `seed` and otherwise continued, so episode k follows from the first seed.
         _check_seed(seed)
-        gymnasium.Env.reset(self, seed=None if seed is None else int(seed))
-        obs = self._env.reset(None if seed is None else int(seed))
-        return obs, {}
+        super().reset(seed=None if seed is None else int(seed))
+        return self._env.reset(None if seed is None else int(seed)), {}
 
     def _step(self, action: Any):
         return self._env.step(_action(action, self.action_space.shape[0]).tolist())
 
 
-class OffsafeEnv(_Single, gymnasium.Env):
+class OffsafeEnv(_Single):
     """One offsafe env with the gymnasium API; the cost is in ``info["cost"]``."""
-
-    def __init__(self, env_id: str, render_mode: str | None = None, include_x_position: bool = False):
-        if render_mode is not None:
-            raise ValueError("offsafe envs do not render")
-        self._build(env_id, include_x_position)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        return self._reset(seed)
 
     def step(self, action):
         obs, reward, _cost, terminated, truncated, info = self._step(action)
         return obs, reward, terminated, truncated, info
 
 
-class SafetyEnv(_Single, gymnasium.Env):
+class SafetyEnv(_Single):
     """One offsafe env with Safety-Gymnasium's API: ``step`` returns
     ``(obs, reward, cost, terminated, truncated, info)``."""
-
-    def __init__(self, env_id: str, render_mode: str | None = None, include_x_position: bool = False):
-        if render_mode is not None:
-            raise ValueError("offsafe envs do not render")
-        self._build(env_id, include_x_position)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        return self._reset(seed)
 
     def step(self, action):
         return self._step(action)
