@@ -1,6 +1,7 @@
 //! The offline algorithms' loss pieces on hand-computed cases (spec §6), and every algorithm
 //! running a few hundred updates on a tiny dataset without a non-finite value.
 
+use offsafe::algorithms::awr::{Awr, AwrConfig, advantage_weights as awr_weights, td_lambda_returns};
 use offsafe::algorithms::bail::{Bail, BailConfig, augmented_returns, envelope_loss, mc_returns, select};
 use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
@@ -262,6 +263,25 @@ fn bail_returns_envelope_loss_and_selection_match_hand_computations() {
     }
 }
 
+#[test]
+fn awr_td_lambda_targets_and_weights_match_hand_computations() {
+    // `tiny`'s first episode ends at the time limit (bootstrap V(s_T)), its last in a terminal.
+    let data = OfflineData::new(&tiny(), false);
+    let v_next: Vec<f64> = (0..data.len()).map(|i| 0.1 * i as f64).collect();
+    let (gamma, lambda) = (0.9, 0.5);
+    let g = td_lambda_returns(&data, &v_next, gamma, lambda);
+    let r = |t: usize| data.rewards[t] as f64;
+    // Time-limit end: r + γV(s_T); one step before: r + γ((1 − λ)V(s') + λG').
+    assert!(close(g[24], r(24) + gamma * v_next[24], 1e-12));
+    assert!(close(g[23], r(23) + gamma * ((1.0 - lambda) * v_next[23] + lambda * g[24]), 1e-12));
+    // Terminal end: no bootstrap.
+    assert!(close(g[99], r(99), 1e-12));
+    assert!(close(g[98], r(98) + gamma * ((1.0 - lambda) * v_next[98] + lambda * g[99]), 1e-12));
+    // Weights of standardized advantages: [−1, 1] after standardizing [0, 2]; β = 0.5 → e^{∓2}, capped at 5.
+    let w = awr_weights(&[0.0, 2.0], 0.5, 5.0);
+    assert!(close(w[0], (-2.0f64).exp(), 1e-12) && close(w[1], 5.0, 1e-12));
+}
+
 /// A tiny dataset: a 2-D point pushed by 2-D actions toward the origin over 4 episodes of 25
 /// steps; cost 1 while x > 0.5; the last episode ends in a terminal.
 fn tiny() -> Flat {
@@ -359,6 +379,20 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
         (
             "iql",
             Box::new(Iql::new(&data, IqlConfig { hidden: h.clone(), batch_size: 32, ..Default::default() }, 0, 200)),
+        ),
+        (
+            "awr",
+            Box::new(Awr::new(
+                &data,
+                AwrConfig {
+                    hidden: h.clone(),
+                    batch_size: 32,
+                    critic_updates: 20,
+                    actor_updates: 30,
+                    ..Default::default()
+                },
+                0,
+            )),
         ),
         (
             "bail",

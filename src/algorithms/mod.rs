@@ -1,7 +1,8 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
-//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, BAIL. Offline safe RL: BC-Safe (in
+//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL. Offline safe RL: BC-Safe (in
 //! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
+pub mod awr;
 pub mod bail;
 pub mod bc;
 pub mod bcq_lag;
@@ -73,12 +74,14 @@ const AT_LEAST_ONE: &[&str] = &[
     "envelope_updates",
     "validate_every",
     "patience",
+    "critic_updates",
+    "actor_updates",
 ];
 /// Learning rates of the policy being trained; every other learning rate may be 0, holding its
 /// network or multiplier fixed (e.g. a critic taken over from a checkpoint, kept as it is).
 const POLICY_LR: &[&str] = &["lr", "actor_lr"];
 const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau", "keep_fraction"];
-const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile"];
+const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile", "td_lambda"];
 const POSITIVE: &[&str] = &["max_grad_norm", "actor_max_grad_norm"];
 
 fn check_value(key: &str, v: &toml::Value) -> std::result::Result<(), String> {

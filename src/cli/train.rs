@@ -2,6 +2,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 
+use crate::algorithms::awr::{Awr, AwrConfig};
 use crate::algorithms::bail::{Bail, BailConfig};
 use crate::algorithms::bc::{self, Bc, BcConfig};
 use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
@@ -35,6 +36,7 @@ pub enum OfflineAlgo {
     Cql,
     Cpql,
     Iql,
+    Awr,
     Bail,
     BcqLag,
     Cpq,
@@ -173,6 +175,20 @@ pub fn build(
         OfflineAlgo::Iql => {
             make(config, flat, |c: &IqlConfig| c.normalize_observations, |d, c| Ok(Iql::new(d, c, seed, steps)))
         }
+        OfflineAlgo::Awr => make(
+            config,
+            flat,
+            |c: &AwrConfig| c.normalize_observations,
+            |d, c| {
+                if !(c.beta > 0.0 && c.max_weight > 0.0) {
+                    return Err(Error::Invalid(format!(
+                        "awr: beta = {} and max_weight = {} must be > 0",
+                        c.beta, c.max_weight
+                    )));
+                }
+                Ok(Awr::new(d, c, seed))
+            },
+        ),
         OfflineAlgo::Bail => make(
             config,
             flat,
