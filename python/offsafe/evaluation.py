@@ -40,9 +40,9 @@ def evaluate(
     cost_limit, normalized_cost`` and ``safe`` (normalized cost ≤ 1; None without a cost limit),
     plus the per-episode ``returns``, ``costs`` and ``lengths``.
 
-    ``policy`` maps a float32 batch of observations (rows) to a batch of actions: a numpy
-    function, a torch module (its output is detached and moved to the CPU) or an
-    :class:`offsafe.CheckpointPolicy`. It should be deterministic for the scores to be
+    ``policy`` maps a float32 numpy batch of observations (rows) to a batch of actions: a numpy
+    function, an :class:`offsafe.CheckpointPolicy`, or a torch network wrapped as
+    ``lambda obs: net(torch.as_tensor(obs))`` (a returned tensor is detached and moved to the CPU). It should be deterministic for the scores to be
     reproducible. ``num_envs`` copies (default ``min(episodes, 16)``) step together in Rust.
     ``include_x_position`` gives locomotion observations the root's x first (NeoRL's datasets).
     """
