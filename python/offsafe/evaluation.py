@@ -43,8 +43,9 @@ def evaluate(
     ``policy`` maps a float32 numpy batch of observations (rows) to a batch of actions: a numpy
     function, an :class:`offsafe.CheckpointPolicy`, or a torch network wrapped as
     ``lambda obs: net(torch.as_tensor(obs))`` (a returned tensor is detached and moved to the
-    CPU). It should be deterministic for the scores to be reproducible. ``num_envs`` copies (default ``min(episodes, 16)``) step together in Rust.
-    ``include_x_position`` gives locomotion observations the root's x first (NeoRL's datasets).
+    CPU). It should be deterministic for the scores to be reproducible. ``num_envs`` copies
+    (default ``min(episodes, 16)``) step together in Rust. ``include_x_position`` gives
+    locomotion observations the root's x first (NeoRL's datasets).
     """
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
