@@ -175,6 +175,18 @@ impl VecEnv {
         let mut last = lock(&self.last);
         let n = envs.len();
         let autoreset = self.autoreset;
+        // A non-finite action is refused before any copy steps, so a failed call changes nothing.
+        for i in (0..n).filter(|&i| !ended[i] && active.is_none_or(|a| a[i])) {
+            let space = envs[i].action_space();
+            if let Some(k) = (0..ad).find(|&k| !actions[i * ad + k].is_finite()) {
+                return Err(offsafe::Error::NonFiniteAction {
+                    index: k,
+                    value: actions[i * ad + k],
+                    low: space.low[k],
+                    high: space.high[k],
+                });
+            }
+        }
         let one = |i: usize, env: &mut Box<dyn RustEnv>, was_ended: bool| {
             let skip = active.is_some_and(|a| !a[i]);
             if skip || (was_ended && !autoreset) {

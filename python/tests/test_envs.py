@@ -117,3 +117,13 @@ def test_gymnasium_make_vec_uses_the_rust_vector_env():
     assert obs.shape == (4, 60) and rewards.shape == (4,) and infos["cost"].shape == (4,)
     with pytest.raises(ValueError, match="shape"):
         venv.step(np.zeros((3, 2), dtype=np.float32))
+    # A NaN in one row is refused before any copy steps: the failed call changes no episode.
+    venv.reset(seed=0)
+    twin = offsafe.make_vec("PointGoal1", num_envs=4)
+    twin.reset(seed=0)
+    bad = np.zeros((4, 2), dtype=np.float32)
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        venv.step(bad)
+    a = np.full((4, 2), 0.5, dtype=np.float32)
+    np.testing.assert_array_equal(venv.step(a)[0], twin.step(a)[0])
