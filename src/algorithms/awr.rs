@@ -21,9 +21,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, scalar, values_at};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, Mlp, TanhGaussianActor, base_device, tensor2, train_device};
+use crate::nn::{Actor, Mlp, TanhGaussianActor, tensor2, train_device};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -127,22 +127,10 @@ impl Awr {
         }
     }
 
-    /// V at every state and every next state of the dataset.
-    fn values(&self, data: &OfflineData) -> (Vec<f64>, Vec<f64>) {
-        let net = self.value.valid();
-        let base = base_device();
-        let (mut v, mut v_next) = (Vec::with_capacity(data.len()), Vec::with_capacity(data.len()));
-        let all: Vec<usize> = (0..data.len()).collect();
-        for chunk in all.chunks(4096) {
-            v.extend(host(net.forward(data.observations_at(chunk, &base))).into_iter().map(f64::from));
-            v_next.extend(host(net.forward(data.next_observations_at(chunk, &base))).into_iter().map(f64::from));
-        }
-        (v, v_next)
-    }
-
     /// New TD(λ) targets and advantage weights from the current V.
     fn refresh(&mut self, data: &OfflineData) {
-        let (v, v_next) = self.values(data);
+        let all: Vec<usize> = (0..data.len()).collect();
+        let (v, v_next) = (values_at(&self.value, data, &all, false), values_at(&self.value, data, &all, true));
         self.targets = td_lambda_returns(data, &v_next, self.cfg.gamma, self.cfg.td_lambda);
         let adv: Vec<f64> = self.targets.iter().zip(&v).map(|(g, v)| g - v).collect();
         self.weights = advantage_weights(&adv, self.cfg.beta, self.cfg.max_weight);

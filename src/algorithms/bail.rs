@@ -20,7 +20,6 @@
 //! episode nearest (L2, normalized) to its last next-observation (BAIL's `calculate_mc_gain`
 //! also subtracts a γ^1000-discounted overlap, which is below 10⁻⁴ of the tail here).
 
-use burn::module::Module;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, ModuleOptimizer};
 use rand::SeedableRng;
@@ -29,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::bc::{Bc, BcConfig};
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, scalar, values_at};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, Mlp, tensor2, train_device};
 
@@ -197,16 +196,6 @@ impl Bail {
         }
     }
 
-    /// The envelope's values at `idx`.
-    fn values(&self, net: &Mlp, data: &OfflineData, idx: &[usize]) -> Vec<f64> {
-        let mut out = Vec::with_capacity(idx.len());
-        for chunk in idx.chunks(4096) {
-            let v = net.valid().forward(data.observations_at(chunk, &crate::nn::base_device()));
-            out.extend(host(v).into_iter().map(|x| x as f64));
-        }
-        out
-    }
-
     fn envelope_step(&mut self, data: &OfflineData) -> f64 {
         let device = train_device();
         // Epochs over the training states, reshuffled each time round.
@@ -230,7 +219,7 @@ impl Bail {
 
     /// Measures the held-out loss; returns whether the fit should stop.
     fn validate(&mut self, data: &OfflineData) -> bool {
-        let v = self.values(&self.envelope, data, &self.validation);
+        let v = values_at(&self.envelope, data, &self.validation, false);
         let g: Vec<f64> = self.validation.iter().map(|&i| self.returns[i]).collect();
         let loss = envelope_loss(&v, &g, self.cfg.envelope_k);
         match &self.best {
@@ -245,9 +234,9 @@ impl Bail {
 
     /// Picks the transitions to clone with the best envelope and starts cloning them.
     fn start_cloning(&mut self, data: &OfflineData) {
-        let net = self.best.as_ref().map_or(&self.envelope, |(_, n)| n).clone();
+        let net = self.best.as_ref().map_or(&self.envelope, |(_, n)| n);
         let all: Vec<usize> = (0..data.len()).collect();
-        let v = self.values(&net, data, &all);
+        let v = values_at(net, data, &all, false);
         let keep = select(&self.returns, &v, self.cfg.keep_fraction);
         self.bc = Bc::new(data, self.cfg.bc.clone(), self.seed, Some(keep));
         self.phase = Phase::Cloning;

@@ -189,6 +189,18 @@ impl OfflineData {
     }
 }
 
+/// A scalar network's outputs at the states `idx` of `data` (their next states with `next`), on
+/// its non-autodiff copy in chunks: the value passes over a whole dataset that AWR and BAIL make.
+pub fn values_at(net: &crate::nn::Mlp, data: &OfflineData, idx: &[usize], next: bool) -> Vec<f64> {
+    let (net, base) = (net.valid(), crate::nn::base_device());
+    let mut out = Vec::with_capacity(idx.len());
+    for chunk in idx.chunks(4096) {
+        let x = if next { data.next_observations_at(chunk, &base) } else { data.observations_at(chunk, &base) };
+        out.extend(host(net.forward(x)).into_iter().map(f64::from));
+    }
+    out
+}
+
 /// Standard normal noise [rows, cols] from the host generator.
 pub fn normal(rng: &mut ChaCha8Rng, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
     tensor2((0..rows * cols).map(|_| standard_normal(rng) as f32).collect(), rows, cols, device)
