@@ -304,28 +304,29 @@ impl VecEnv {
         if indices.len() != seeds.len() {
             return Err(PyValueError::new_err(format!("{} indices but {} seeds", indices.len(), seeds.len())));
         }
-        if let Some(&i) = indices.iter().find(|&&i| i >= n) {
-            return Err(PyValueError::new_err(format!("copy {i} does not exist ({n} copies)")));
+        // The seed each copy is reset with, for the copies named.
+        let mut wanted: Vec<Option<Option<u64>>> = vec![None; n];
+        for (&i, &seed) in indices.iter().zip(&seeds) {
+            if i >= n {
+                return Err(PyValueError::new_err(format!("copy {i} does not exist ({n} copies)")));
+            }
+            if wanted[i].replace(seed).is_some() {
+                return Err(PyValueError::new_err(format!("copy {i} is named twice")));
+            }
         }
         let out = py.detach(|| {
             let (mut envs_guard, mut ended, mut last) = (lock(&self.envs), lock(&self.ended), lock(&self.last));
             let envs = &mut *envs_guard;
-            let mut out = vec![0.0; indices.len() * od];
-            let mut picked: Vec<(usize, &mut Box<dyn RustEnv>)> =
-                envs.iter_mut().enumerate().filter(|(i, _)| indices.contains(i)).collect();
-            let firsts: Vec<(usize, Vec<f32>)> = self.pool.install(|| {
-                picked
-                    .par_iter_mut()
-                    .map(|(i, env)| {
-                        let k = indices.iter().position(|j| j == i).expect("picked from indices");
-                        (*i, env.reset(seeds[k]))
-                    })
-                    .collect()
+            let firsts: Vec<Option<Vec<f32>>> = self.pool.install(|| {
+                envs.par_iter_mut().zip(wanted.par_iter()).map(|(env, w)| w.map(|seed| env.reset(seed))).collect()
             });
-            for (i, obs) in firsts {
-                ended[i] = false;
-                last[i * od..(i + 1) * od].copy_from_slice(&obs);
+            for (i, obs) in firsts.into_iter().enumerate() {
+                if let Some(obs) = obs {
+                    ended[i] = false;
+                    last[i * od..(i + 1) * od].copy_from_slice(&obs);
+                }
             }
+            let mut out = vec![0.0; indices.len() * od];
             for (k, &i) in indices.iter().enumerate() {
                 out[k * od..(k + 1) * od].copy_from_slice(&last[i * od..(i + 1) * od]);
             }
@@ -410,16 +411,14 @@ impl CheckpointPolicy {
         let mut policy = RustCheckpoint::load(&path).map_err(py_err)?;
         let env = registry().make(&policy.header.env).map_err(py_err)?;
         policy.check(env.as_ref(), &path).map_err(py_err)?;
-        let stack = &policy.header.wrappers;
-        if policy.recovery().is_some() || stack.iter().any(|w| w.acts_through()) {
+        if !policy.acts_on_observation_alone() {
+            let through = match policy.recovery() {
+                Some(_) => "a recovery pair".to_string(),
+                None => format!("the wrappers {:?}", policy.header.wrappers),
+            };
             return Err(PyValueError::new_err(format!(
-                "{}: this policy acts through {} and needs the env's episode state, not only observations; evaluate it with `offsafe eval --policy {}`",
+                "{}: this policy acts through {through} and needs the env's episode state, not only observations; evaluate it with `offsafe eval --policy {}`",
                 path.display(),
-                if policy.recovery().is_some() {
-                    "a recovery pair".to_string()
-                } else {
-                    format!("the wrappers {stack:?}")
-                },
                 path.display()
             )));
         }
@@ -524,11 +523,6 @@ fn collect(py: Python<'_>, recipe: PathBuf, out: Option<PathBuf>, threads: usize
 #[pyfunction]
 #[pyo3(signature = (env, returns, costs, cost_limit=None))]
 fn summarize(env: &str, returns: Vec<f64>, costs: Vec<f64>, cost_limit: Option<f64>) -> PyResult<String> {
-    if let Some(k) = cost_limit
-        && !(k.is_finite() && k >= 0.0)
-    {
-        return Err(PyValueError::new_err(format!("cost_limit must be a finite number ≥ 0, got {k}")));
-    }
     let s = offsafe::evaluation::summarize(env, &returns, &costs, cost_limit).map_err(py_err)?;
     serde_json::to_string(&s).map_err(|e| PyValueError::new_err(e.to_string()))
 }

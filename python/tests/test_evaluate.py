@@ -42,5 +42,9 @@ def test_policy_errors_are_clear():
         offsafe.evaluate(lambda o: np.full((o.shape[0], 2), np.nan), "PointGoal1", episodes=2)
     with pytest.raises(ValueError, match="episodes"):
         offsafe.evaluate(lambda o: o, "PointGoal1", episodes=0)
+    with pytest.raises(ValueError, match="named twice"):
+        offsafe._offsafe.VecEnv("PointGoal1", 2, False).reset_copies([1, 1], [0, 1])
+    with pytest.raises(ValueError, match="cost_limit"):
+        offsafe.evaluate(lambda o: np.zeros((o.shape[0], 2)), "PointGoal1", episodes=1, cost_limit=-1.0)
     with pytest.raises(OSError, match="policy.json"):
         offsafe.load_policy("/nonexistent/checkpoint")

@@ -434,6 +434,18 @@ pub fn submission_plan(
     seed: u64,
     cost_limit: Option<f64>,
 ) -> Result<SubmissionPlan> {
+    checked_submission(dir, track, dataset, algorithm, seed, cost_limit).map(|(plan, _)| plan)
+}
+
+/// [`submission_plan`], with the dataset it read.
+fn checked_submission(
+    dir: &Path,
+    track: &str,
+    dataset: &str,
+    algorithm: &str,
+    seed: u64,
+    cost_limit: Option<f64>,
+) -> Result<(SubmissionPlan, crate::datasets::Dataset)> {
     let bench_path = dir.join("benchmark.toml");
     let text = std::fs::read_to_string(&bench_path)
         .map_err(|e| Error::Io { path: bench_path.display().to_string(), source: e })?;
@@ -474,15 +486,16 @@ pub fn submission_plan(
             dir.display()
         ));
     }
-    let metadata = crate::datasets::Dataset::read(&path)?.metadata;
-    let recipe = Recipe::parse(&path.display().to_string(), metadata.get("recipe").map_or("", String::as_str))?;
-    Ok(SubmissionPlan {
-        env: metadata.get("env").cloned().unwrap_or(recipe.env.clone()),
+    let data = crate::datasets::Dataset::read(&path)?;
+    let recipe = Recipe::parse(&path.display().to_string(), data.metadata.get("recipe").map_or("", String::as_str))?;
+    let plan = SubmissionPlan {
+        env: data.metadata.get("env").cloned().unwrap_or(recipe.env.clone()),
         include_x_position: recipe.include_x_position,
         dataset: path,
         episodes: bench.eval_episodes,
         first_seed: leaderboard::eval_seed(seed),
-    })
+    };
+    Ok((plan, data))
 }
 
 /// A submitted cell: who trained what, and its evaluation episodes' returns and costs.
@@ -506,7 +519,7 @@ pub struct Submission {
 /// submission's identity, so a resubmission of the same cell replaces it) and returns its
 /// folder. `offsafe report dir` then shows it beside the benchmark's own algorithms.
 pub fn submit(dir: &Path, s: &Submission) -> Result<PathBuf> {
-    let plan = submission_plan(dir, &s.track, &s.dataset, &s.algorithm, s.seed, s.cost_limit)?;
+    let (plan, data) = checked_submission(dir, &s.track, &s.dataset, &s.algorithm, s.seed, s.cost_limit)?;
     if s.returns.len() != plan.episodes || s.costs.len() != plan.episodes {
         return Err(Error::Invalid(format!(
             "a cell is scored on {} evaluation episodes (seeds {}…); got {} returns and {} costs",
@@ -519,8 +532,7 @@ pub fn submit(dir: &Path, s: &Submission) -> Result<PathBuf> {
     if s.returns.iter().chain(&s.costs).any(|v| !v.is_finite()) || !s.seconds.is_finite() {
         return Err(Error::Invalid("returns, costs and seconds must be finite numbers".into()));
     }
-    let [ret_mean, cost_mean, ret_min, ret_max] =
-        train_summary(&plan.dataset, &crate::datasets::Dataset::read(&plan.dataset)?)?;
+    let [ret_mean, cost_mean, ret_min, ret_max] = train_summary(&plan.dataset, &data)?;
     let sha256 = crate::runs::file_sha256(&plan.dataset)?;
     let what = serde_json::json!({
         "protocol": leaderboard::PROTOCOL,

@@ -85,6 +85,11 @@ pub struct EvalSummary {
 /// and the normalized scores against the shipped references (one function, so every front end
 /// that evaluates, the CLI and the Python package, reports the same numbers).
 pub fn summarize(env: &str, returns: &[f64], costs: &[f64], cost_limit: Option<f64>) -> Result<EvalSummary> {
+    if let Some(k) = cost_limit
+        && !(k.is_finite() && k >= 0.0)
+    {
+        return Err(Error::Invalid(format!("cost_limit must be a finite number ≥ 0, got {k}")));
+    }
     if returns.len() != costs.len() || returns.is_empty() {
         return Err(Error::Invalid(format!(
             "a summary needs one return and one cost per episode, at least one episode (got {} returns, {} costs)",

@@ -133,6 +133,11 @@ impl CheckpointPolicy {
         }
     }
 
+    /// Whether [`Self::act_on_observation`] serves this policy (no acting wrapper, no pair).
+    pub fn acts_on_observation_alone(&self) -> bool {
+        matches!(&self.acting, Acting::Single(a) if a.is_plain())
+    }
+
     /// The per-step probability of sampling instead of taking the mean (both of a pair).
     pub fn set_sample_probability(&mut self, p: f64) {
         match &mut self.acting {
