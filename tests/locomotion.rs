@@ -232,3 +232,23 @@ fn open_loop_gait_moves_forward_or_stays_upright() {
         }
     }
 }
+
+/// The engine is rapier3d 0.36.1 with a faster multibody mass matrix (`patches/rapier3d`); the
+/// patch keeps every floating-point operation, so each robot's episode is bit for bit the one the
+/// crates.io release computes. These returns were recorded with the unpatched crate (`offsafe
+/// rollout --env ID --policy P --episodes 1 --json`, seed 0) and must never move unless the
+/// dynamics are meant to change (then the zoo, datasets and leaderboard are stale).
+#[test]
+fn trajectories_are_the_unpatched_engines_bit_for_bit() {
+    for (id, policy, length, ret) in [
+        ("HalfCheetah", PolicySpec::Random, 1000, -434.15959182867107),
+        ("Hopper", PolicySpec::Gait, 184, 166.54452034225918),
+        ("Walker2d", PolicySpec::Gait, 304, 191.22051854641816),
+        ("Ant", PolicySpec::Random, 1000, -370.2917292599677),
+        ("Swimmer", PolicySpec::Random, 1000, -28.082384549148387),
+    ] {
+        let (episodes, _) = offsafe::rollout::rollout(registry(), id, &policy, 1, 0, 1).unwrap();
+        assert_eq!(episodes[0].length, length, "{id}");
+        assert_eq!(episodes[0].ret.to_bits(), f64::to_bits(ret), "{id}: {} against {ret}", episodes[0].ret);
+    }
+}
