@@ -6,6 +6,7 @@ mod compare;
 mod dataset;
 mod envs;
 mod online;
+mod ope;
 mod references;
 mod rollout;
 mod train;
@@ -62,6 +63,9 @@ pub enum Command {
     /// Measure the random and expert reference returns (fresh episodes) and write the
     /// reference table that normalizes scores.
     References(references::ReferencesArgs),
+    /// Off-policy evaluation: estimate checkpoints' return and cost from a dataset alone (FQE) and
+    /// score the estimates against their true values in simulation (DOPE's metrics, safety).
+    Ope(ope::OpeArgs),
     /// Inspect, verify or export a dataset file.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -139,5 +143,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => train::run_eval(&registry, a),
         Command::References(a) => references::run(&registry, a),
         Command::Dataset(c) => dataset::run(&registry, c),
+        Command::Ope(a) => ope::run(&registry, a),
     }
 }

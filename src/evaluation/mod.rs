@@ -5,6 +5,7 @@
 //! - normalized cost (DSRL): (C + ε)/(κ + ε) with ε = 1 only when κ = 0; safe when ≤ 1.
 
 pub mod leaderboard;
+pub mod ope;
 pub mod plots;
 
 use std::collections::BTreeMap;

@@ -76,6 +76,19 @@ impl Network {
     }
 }
 
+impl Network {
+    /// The mean actions for rows of observations (n × the env's observation size), in one
+    /// forward pass.
+    fn mean_actions(&self, rows: &[f32], n: usize) -> Vec<f32> {
+        let width = rows.len() / n.max(1);
+        let mut buf = Vec::with_capacity(n * self.input_dim);
+        for row in rows.chunks(width.max(1)) {
+            self.normalizer.apply(&row[self.skip..], &mut buf);
+        }
+        values(self.actor.mean_action(tensor2(buf, n, self.input_dim, &base_device())))
+    }
+}
+
 /// How a loaded checkpoint acts: its network through its wrappers, or the Recovery RL pair.
 enum Acting {
     Single(Box<ActingThrough<Network>>),
@@ -129,6 +142,15 @@ impl CheckpointPolicy {
     pub fn act_on_observation(&mut self, observation: &[f32]) -> Option<Vec<f32>> {
         match &mut self.acting {
             Acting::Single(a) if a.is_plain() => Some(a.inner.action(observation)),
+            _ => None,
+        }
+    }
+
+    /// [`Self::act_on_observation`] for `n` rows of observations at once (row-major), the mean
+    /// action of each (off-policy evaluation queries a dataset's states in batches).
+    pub fn act_on_observations(&self, rows: &[f32], n: usize) -> Option<Vec<f32>> {
+        match &self.acting {
+            Acting::Single(a) if a.is_plain() && n > 0 && rows.len() % n == 0 => Some(a.inner.mean_actions(rows, n)),
             _ => None,
         }
     }
