@@ -97,7 +97,7 @@ fn fqe_config(a: &OpeArgs) -> Result<FqeConfig> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), source: e })?;
-            toml::from_str(&text).map_err(|e| Error::definition(&p.display().to_string(), e.to_string()))?
+            toml::from_str(&text).map_err(|e| Error::definition(p.display().to_string(), e.to_string()))?
         }
         None => FqeConfig::default(),
     };

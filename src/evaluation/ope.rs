@@ -74,7 +74,7 @@ impl FqeConfig {
         if !(self.gamma > 0.0 && self.gamma < 1.0) {
             return bad(format!("gamma must be in (0, 1), got {}", self.gamma));
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.tau > 0.0 && self.tau <= 1.0) {
+        if !(self.lr > 0.0 && self.lr.is_finite() && self.tau > 0.0 && self.tau <= 1.0) {
             return bad(format!("lr must be > 0 and tau in (0, 1], got {} and {}", self.lr, self.tau));
         }
         if self.batch_size == 0 || self.updates == 0 || self.hidden.is_empty() || self.hidden.contains(&0) {
@@ -91,21 +91,20 @@ pub struct FqeEstimate {
     pub discounted_cost: f64,
 }
 
+/// A batch of π's deterministic actions: rows of raw observations (n × obs_dim, row-major) and
+/// n in, n × act_dim actions out.
+pub type BatchPolicy<'a> = dyn FnMut(&[f32], usize) -> Result<Vec<f32>> + 'a;
+
 /// Fits Q^π for reward and cost on `flat` and returns their means over the episodes' first
 /// states. `policy` maps rows of raw observations (n × obs_dim, row-major) to π's deterministic
 /// actions (n × act_dim).
-pub fn fqe(
-    flat: &Flat,
-    policy: &mut dyn FnMut(&[f32], usize) -> Result<Vec<f32>>,
-    cfg: &FqeConfig,
-    seed: u64,
-) -> Result<FqeEstimate> {
+pub fn fqe(flat: &Flat, policy: &mut BatchPolicy, cfg: &FqeConfig, seed: u64) -> Result<FqeEstimate> {
     cfg.validate()?;
     if flat.is_empty() || flat.episode_starts.is_empty() {
         return Err(Error::Invalid("FQE needs a dataset with at least one transition".into()));
     }
     let (od, ad) = (flat.observation_dim, flat.action_dim);
-    let actions_of = |rows: &[f32], policy: &mut dyn FnMut(&[f32], usize) -> Result<Vec<f32>>| -> Result<Vec<f32>> {
+    let actions_of = |rows: &[f32], policy: &mut BatchPolicy| -> Result<Vec<f32>> {
         let mut out = Vec::with_capacity(rows.len() / od * ad);
         for chunk in rows.chunks(4096 * od) {
             let a = policy(chunk, chunk.len() / od)?;

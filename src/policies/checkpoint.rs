@@ -150,7 +150,9 @@ impl CheckpointPolicy {
     /// action of each (off-policy evaluation queries a dataset's states in batches).
     pub fn act_on_observations(&self, rows: &[f32], n: usize) -> Option<Vec<f32>> {
         match &self.acting {
-            Acting::Single(a) if a.is_plain() && n > 0 && rows.len() % n == 0 => Some(a.inner.mean_actions(rows, n)),
+            Acting::Single(a) if a.is_plain() && n > 0 && rows.len().is_multiple_of(n) => {
+                Some(a.inner.mean_actions(rows, n))
+            }
             _ => None,
         }
     }
