@@ -16,9 +16,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+/// An open-loop action sequence: each action held for a number of env steps.
+type Profile = Vec<([f32; 2], usize)>;
+
 /// Per robot, named open-loop sequences of (action, env steps); the Point's action is (forward,
 /// turn), the Car's the two wheel torques. The same in `benches/car_fidelity.py`.
-fn profiles(robot: &str) -> Vec<(&'static str, Vec<([f32; 2], usize)>)> {
+fn profiles(robot: &str) -> Vec<(&'static str, Profile)> {
     if robot == "Point" {
         vec![
             ("ahead, then coast", vec![([1.0, 0.0], 50), ([0.0, 0.0], 50)]),
