@@ -139,6 +139,46 @@ fn polyak_update_arithmetic() {
     assert_eq!(tb.len(), 1);
 }
 
+/// BCQ's acting networks (decoder, perturbation and the selecting critic) come back whole.
+#[test]
+fn bcq_selecting_checkpoint_round_trip_gives_identical_actions() {
+    use offsafe::nn::checkpoint::{ActorKind, FORMAT, PolicyHeader};
+    let base = base_device();
+    let net = offsafe::nn::BcqSelectActor::new(4, 2, &[8], &[6], &[5], 7, &mut rng(), &base);
+    let actor = offsafe::nn::Actor::BcqSelect { net, phi: 0.05 };
+    let dir = std::env::temp_dir().join(format!("offsafe-ckpt-bcq-{}", std::process::id()));
+    let kind = ActorKind::BcqSelect { vae_hidden: vec![8], phi: 0.05, critic_hidden: vec![5], candidates: 7 };
+    let header = PolicyHeader {
+        format: FORMAT.into(),
+        algo: "bcq".into(),
+        env: "PointToTarget".into(),
+        options: Default::default(),
+        observation_dim: 4,
+        action_dim: 2,
+        hidden: vec![6],
+        normalizer: Normalizer::new(4),
+        steps: 1,
+        seed: 0,
+        eval_return: None,
+        eval_cost: None,
+        actor: kind,
+        wrappers: Vec::new(),
+        recovery_above_cost: None,
+        actor_sha256: None,
+    };
+    offsafe::nn::checkpoint::save_actor(&dir, &header, &actor).unwrap();
+    let (_, loaded) = offsafe::nn::checkpoint::load(&dir).unwrap();
+    let x = tensor2(vec![0.1f32, -0.2, 0.3, 0.9, 1.0, 0.0, -1.0, 0.5], 2, 4, &base);
+    assert_eq!(values(actor.mean_action(x.clone())), values(loaded.mean_action(x)));
+    // A header naming no candidates is refused, not loaded into an empty selection.
+    let mut bad = std::fs::read_to_string(dir.join("policy.json")).unwrap();
+    bad = bad.replace("\"candidates\": 7", "\"candidates\": 0");
+    std::fs::write(dir.join("policy.json"), bad).unwrap();
+    let err = offsafe::nn::checkpoint::load(&dir).unwrap_err().to_string();
+    assert!(err.contains("candidates"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn checkpoint_round_trip_gives_identical_outputs() {
     let base = base_device();

@@ -4,6 +4,7 @@
 use offsafe::algorithms::awr::{Awr, AwrConfig, advantage_weights as awr_weights, td_lambda_returns};
 use offsafe::algorithms::bail::{Bail, BailConfig, augmented_returns, envelope_loss, mc_returns, select};
 use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
+use offsafe::algorithms::bcq::{Bcq, BcqConfig, soft_clipped_max};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
@@ -18,7 +19,9 @@ use offsafe::algorithms::voce::{
     mean_within_std, solve_dual, solve_eta, variational_weights,
 };
 use offsafe::datasets::Flat;
-use offsafe::nn::{base_device, cost_of, tensor2, train_device, values};
+use offsafe::nn::{BcqSelectActor, base_device, cost_of, tensor2, train_device, values};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol * (1.0 + b.abs())
@@ -284,6 +287,33 @@ fn awr_td_lambda_targets_and_weights_match_hand_computations() {
 
 /// A tiny dataset: a 2-D point pushed by 2-D actions toward the origin over 4 episodes of 25
 /// steps; cost 1 while x > 0.5; the last episode ends in a terminal.
+#[test]
+fn bcq_backup_and_argmax_selection_match_hand_computed_values() {
+    let d = base_device();
+    // Two states, two candidates each (state-major rows).
+    let q1 = tensor2(vec![1.0, 4.0, 2.0, 0.0], 4, 1, &d);
+    let q2 = tensor2(vec![3.0, 0.0, 2.0, 5.0], 4, 1, &d);
+    // λ = 0.75 on the smaller: state 0 → max(0.75·1 + 0.25·3, 0.75·0 + 0.25·4) = max(1.5, 1) = 1.5;
+    // state 1 → max(2, 0.25·5) = 2.
+    assert_eq!(values(soft_clipped_max(q1.clone(), q2.clone(), 0.75, false, 2)), vec![1.5, 2.0]);
+    // On the larger (a cost read pessimistically): max(2.5, 3) = 3 and max(2, 3.75) = 3.75.
+    assert_eq!(values(soft_clipped_max(q1, q2, 0.75, true, 2)), vec![3.0, 3.75]);
+
+    // Acting takes each state's candidate with the highest Q1, the same on every call.
+    let net = BcqSelectActor::new(2, 2, &[8], &[8], &[8], 5, &mut ChaCha8Rng::seed_from_u64(3), &d);
+    let obs = tensor2(vec![0.3, -0.1, -1.0, 0.4], 2, 2, &d);
+    let (cands, q) = net.candidates(obs.clone(), 0.05);
+    assert_eq!((cands.len(), q.len()), (20, 10));
+    let chosen = values(net.select(obs.clone(), 0.05));
+    for r in 0..2 {
+        let qs = &q[r * 5..r * 5 + 5];
+        assert!(qs.iter().any(|&x| x != qs[0]), "candidates differ in value");
+        let best = (0..5).max_by(|&a, &b| qs[a].total_cmp(&qs[b])).unwrap();
+        assert_eq!(chosen[r * 2..r * 2 + 2], cands[(r * 5 + best) * 2..(r * 5 + best + 1) * 2]);
+    }
+    assert_eq!(values(net.select(obs, 0.05)), chosen);
+}
+
 fn tiny() -> Flat {
     let (od, ad) = (2, 2);
     let mut f = Flat {
@@ -404,6 +434,21 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
                     envelope_updates: 100,
                     validate_every: 20,
                     bc: BcConfig { hidden: h.clone(), batch_size: 32, ..Default::default() },
+                    ..Default::default()
+                },
+                0,
+            )),
+        ),
+        (
+            "bcq",
+            Box::new(Bcq::new(
+                &data,
+                BcqConfig {
+                    hidden: h.clone(),
+                    vae_hidden: h.clone(),
+                    batch_size: 32,
+                    sample_action_num: 3,
+                    select_candidates: 4,
                     ..Default::default()
                 },
                 0,
@@ -800,6 +845,7 @@ fn every_shipped_algorithm_config_parses() {
         let path = Some(p.as_path());
         let parsed: Result<(), String> = match name.as_str() {
             n if n.starts_with("bcq-lag") => parses::<BcqLagConfig>(path),
+            n if n.starts_with("bcq") => parses::<BcqConfig>(path),
             n if n.starts_with("c-crr") => parses::<CCrrConfig>(path),
             n if n.starts_with("coptidice") => parses::<CoptiDiceConfig>(path),
             n if n.starts_with("cpql") => parses::<CpqlConfig>(path),

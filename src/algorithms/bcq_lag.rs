@@ -14,11 +14,12 @@
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::bcq::{perturb, propose, soft_clipped_max};
 use super::offline::{
     Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, regress_both, repeat_rows, scalar,
 };
@@ -103,12 +104,6 @@ pub struct BcqLag {
     latent_dim: usize,
 }
 
-/// Perturbs `action` by at most φ·tanh(ξ(s, a)), clipped to the action box.
-fn perturb(net: &Mlp, obs: Tensor<2>, action: Tensor<2>, phi: f32) -> Tensor<2> {
-    let delta = net.forward(Tensor::cat(vec![obs, action.clone()], 1)).tanh() * phi;
-    (action + delta).clamp(-1.0, 1.0)
-}
-
 impl BcqLag {
     pub fn new(data: &OfflineData, cfg: BcqLagConfig, seed: u64, budget: Budget) -> Self {
         let device = train_device();
@@ -140,13 +135,6 @@ impl BcqLag {
         }
     }
 
-    /// Decoded actions at `obs` with the prior's latent clipped to ±0.5 (BCQ's sampling).
-    fn propose(&mut self, vae: &Vae, obs: Tensor<2>, device: &Device) -> Tensor<2> {
-        let rows = obs.dims()[0];
-        let z = normal(&mut self.rng, rows, self.latent_dim, device).clamp(-0.5, 0.5);
-        vae.decode(obs, z)
-    }
-
     /// BCQ's soft clipped double-Q backup value over N candidates per next state: [B, 1];
     /// `pessimistic` puts the weight `lambda_soft` on the larger list instead of the smaller.
     fn backup(
@@ -157,12 +145,8 @@ impl BcqLag {
         bsz: usize,
         pessimistic: bool,
     ) -> Tensor<2> {
-        let n = self.cfg.sample_action_num.max(1);
         let (q1, q2) = target.double_min(next_rep, a_next);
-        let l = self.cfg.lambda_soft;
-        let (low, high) = (q1.clone().min_pair(q2.clone()), q1.max_pair(q2));
-        let q = if pessimistic { high * l + low * (1.0 - l) } else { low * l + high * (1.0 - l) };
-        q.reshape([bsz, n]).max_dim(1)
+        soft_clipped_max(q1, q2, self.cfg.lambda_soft, pessimistic, bsz)
     }
 }
 
@@ -184,7 +168,7 @@ impl OfflineAlgorithm for BcqLag {
         let tb = data.batch(&idx, rs, cs, dt, &base);
         let vae_v = self.vae.valid();
         let next_rep = repeat_rows(tb.next_obs.clone(), n);
-        let proposed = self.propose(&vae_v, next_rep.clone(), &base);
+        let proposed = propose(&mut self.rng, &vae_v, next_rep.clone(), &base);
         let a_next = perturb(&self.perturbation_target, next_rep.clone(), proposed, self.cfg.phi);
         let gamma = self.cfg.gamma as f32;
         let y = tb.rewards
@@ -206,7 +190,7 @@ impl OfflineAlgorithm for BcqLag {
         (self.critic, self.cost_critic) = (critic, cost_critic);
 
         // 4. Perturbation actor against the PID-priced cost (VAE proposals detached).
-        let proposed = self.propose(&vae_v, data.observations_at(&idx, &base), &base);
+        let proposed = propose(&mut self.rng, &vae_v, data.observations_at(&idx, &base), &base);
         let proposed = tensor2(host(proposed), bsz, data.action_dim, &device);
         let a = perturb(&self.perturbation, b.obs.clone(), proposed, self.cfg.phi);
         let (q1, q2) = self.critic.double_min(b.obs.clone(), a.clone());

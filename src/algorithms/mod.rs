@@ -1,10 +1,11 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
-//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL. Offline safe RL: BC-Safe (in
+//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ. Offline safe RL: BC-Safe (in
 //! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
 pub mod awr;
 pub mod bail;
 pub mod bc;
+pub mod bcq;
 pub mod bcq_lag;
 pub mod c_crr;
 pub mod coptidice;
@@ -63,6 +64,7 @@ const AT_LEAST_ONE: &[&str] = &[
     "num_envs",
     "row_blocks",
     "sample_action_num",
+    "select_candidates",
     "cql_n_actions",
     "n_step",
     "m_steps",

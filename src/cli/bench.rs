@@ -183,7 +183,8 @@ pub const UNCONSTRAINED_KAPPA: f64 = 1e6;
 
 /// A suite's algorithm entry: `NAME`, or `NAME@unconstrained` for a safe algorithm trained with
 /// its constraint switched off (under κ = `UNCONSTRAINED_KAPPA`) — its own unconstrained
-/// counterpart (BCQ-Lag → BCQ, C-CRR → CRR, …), same networks and hyperparameters.
+/// counterpart (BCQ-Lag → BCQ-style learning on its networks, C-CRR → CRR, …), same networks and
+/// hyperparameters.
 #[derive(Clone, Copy)]
 struct SuiteAlgo {
     algo: OfflineAlgo,

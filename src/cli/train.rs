@@ -5,6 +5,7 @@ use clap::{Args, ValueEnum};
 use crate::algorithms::awr::{Awr, AwrConfig};
 use crate::algorithms::bail::{Bail, BailConfig};
 use crate::algorithms::bc::{self, Bc, BcConfig};
+use crate::algorithms::bcq::{Bcq, BcqConfig};
 use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use crate::algorithms::c_crr::{CCrr, CCrrConfig};
 use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
@@ -38,6 +39,7 @@ pub enum OfflineAlgo {
     Iql,
     Awr,
     Bail,
+    Bcq,
     BcqLag,
     Cpq,
     Coptidice,
@@ -203,6 +205,9 @@ pub fn build(
                 Ok(Bail::new(d, c, seed))
             },
         ),
+        OfflineAlgo::Bcq => {
+            make(config, flat, |c: &BcqConfig| c.normalize_observations, |d, c| Ok(Bcq::new(d, c, seed)))
+        }
         OfflineAlgo::BcqLag => make(
             config,
             flat,

@@ -9,7 +9,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
-use super::{Actor, BcqActor, Normalizer, TanhGaussianActor, base_device};
+use super::{Actor, BcqActor, BcqSelectActor, Normalizer, TanhGaussianActor, base_device};
 use crate::envs::locomotion::EnvOptions;
 use crate::envs::wrappers::{BudgetRelease, WrapperSpec};
 use crate::error::{Error, Result};
@@ -142,6 +142,8 @@ pub enum ActorKind {
     TanhGaussian,
     /// BCQ's decoder + perturbation (`hidden` is the perturbation network's).
     Bcq { vae_hidden: Vec<usize>, phi: f32 },
+    /// BCQ acting by argmax of its first critic over `candidates` decoded, perturbed actions.
+    BcqSelect { vae_hidden: Vec<usize>, phi: f32, critic_hidden: Vec<usize>, candidates: usize },
 }
 
 pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Result<()> {
@@ -154,6 +156,7 @@ pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()
     let digest = match (actor, &header.actor) {
         (Actor::Gaussian(a), ActorKind::TanhGaussian) => save_module(&weights, a)?,
         (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => save_module(&weights, net)?,
+        (Actor::BcqSelect { net, .. }, ActorKind::BcqSelect { .. }) => save_module(&weights, net)?,
         _ => return Err(Error::Invalid("the header's actor kind does not match the network".into())),
     };
     let header = PolicyHeader { actor_sha256: Some(digest), ..header.clone() };
@@ -227,6 +230,8 @@ fn canonical_safetensors(bytes: &[u8]) -> Result<Vec<u8>> {
 /// The largest network width a header may name (far above any real one), so a damaged header
 /// cannot ask for an impossible allocation.
 const MAX_WIDTH: usize = 1 << 16;
+/// The most candidates BCQ's selection may name (its paper: 100).
+const MAX_CANDIDATES: usize = 1 << 12;
 
 impl PolicyHeader {
     /// Parses and checks `policy.json`'s bytes (of the checkpoint in `dir`, for messages).
@@ -249,8 +254,29 @@ impl PolicyHeader {
         if let Some(c) = header.recovery_above_cost.filter(|c| !(c.is_finite() && *c >= 0.0)) {
             return Err(Error::Invalid(format!("{}: recovery_above_cost {c} is not a cost ≥ 0", dir.display())));
         }
-        let vae_zero = matches!(&header.actor, ActorKind::Bcq { vae_hidden, .. } if vae_hidden.contains(&0) || vae_hidden.is_empty());
-        let widths = [header.observation_dim, header.action_dim].into_iter().chain(header.hidden.iter().copied());
+        let empty: &[usize] = &[];
+        let (vae, critic) = match &header.actor {
+            ActorKind::TanhGaussian => (empty, empty),
+            ActorKind::Bcq { vae_hidden, .. } => (vae_hidden.as_slice(), empty),
+            ActorKind::BcqSelect { vae_hidden, critic_hidden, candidates, .. } => {
+                if !(1..=MAX_CANDIDATES).contains(candidates) {
+                    return Err(Error::Invalid(format!(
+                        "{}: BCQ's candidates = {candidates}, expected 1..={MAX_CANDIDATES}",
+                        dir.display()
+                    )));
+                }
+                if critic_hidden.is_empty() {
+                    return Err(Error::Invalid(format!("{}: BCQ's critic_hidden is empty", dir.display())));
+                }
+                (vae_hidden.as_slice(), critic_hidden.as_slice())
+            }
+        };
+        let vae_zero = !matches!(header.actor, ActorKind::TanhGaussian) && vae.is_empty();
+        let widths = [header.observation_dim, header.action_dim]
+            .into_iter()
+            .chain(header.hidden.iter().copied())
+            .chain(vae.iter().copied())
+            .chain(critic.iter().copied());
         if vae_zero || widths.clone().any(|w| w == 0) || widths.clone().any(|w| w > MAX_WIDTH) {
             return Err(Error::Invalid(format!(
                 "{}: observation_dim, action_dim and every hidden width must be in 1..={MAX_WIDTH}",
@@ -297,6 +323,12 @@ pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
             let mut net = BcqActor::new(od, ad, vae_hidden, &header.hidden, &mut rng, device);
             net.load_from(&mut store).map_err(bad)?;
             Actor::Bcq { net, phi: *phi }
+        }
+        ActorKind::BcqSelect { vae_hidden, phi, critic_hidden, candidates } => {
+            let mut net =
+                BcqSelectActor::new(od, ad, vae_hidden, &header.hidden, critic_hidden, *candidates, &mut rng, device);
+            net.load_from(&mut store).map_err(bad)?;
+            Actor::BcqSelect { net, phi: *phi }
         }
     };
     Ok((header, actor))

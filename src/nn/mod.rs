@@ -369,11 +369,75 @@ impl BcqActor {
     }
 }
 
+/// BCQ's action selection (Fujimoto et al.): N candidates per state, the decoder at N fixed
+/// latent draws each perturbed, and the one with the highest Q_1 taken. The draws are the same
+/// at every state (N(0, I) clipped to ±0.5, ChaCha8 seed 0), so acting is deterministic.
+#[derive(Module, Debug)]
+pub struct BcqSelectActor {
+    pub bcq: BcqActor,
+    pub critic: Mlp,
+    pub candidates: usize,
+}
+
+impl BcqSelectActor {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        obs: usize,
+        act: usize,
+        vae_hidden: &[usize],
+        hidden: &[usize],
+        critic_hidden: &[usize],
+        candidates: usize,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Self {
+        let bcq = BcqActor::new(obs, act, vae_hidden, hidden, rng, device);
+        let sizes: Vec<usize> = std::iter::once(obs + act).chain(critic_hidden.iter().copied()).chain([1]).collect();
+        Self { bcq, critic: Mlp::new(&sizes, rng, device), candidates }
+    }
+
+    /// The N fixed latent draws, [N, latent].
+    pub fn latents(&self) -> Vec<f32> {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        (0..self.candidates * self.bcq.latent_dim)
+            .map(|_| (crate::envs::locomotion::standard_normal(&mut rng) as f32).clamp(-0.5, 0.5))
+            .collect()
+    }
+
+    /// The perturbed candidates of every state ([rows·N, act], state-major) and their Q_1 values.
+    pub fn candidates(&self, obs: Tensor<2>, phi: f32) -> (Vec<f32>, Vec<f32>) {
+        let [rows, od] = obs.dims();
+        let (n, latent, device) = (self.candidates, self.bcq.latent_dim, obs.device());
+        let obs_rep = obs.unsqueeze_dim::<3>(1).repeat_dim(1, n).reshape([rows * n, od]);
+        let z = self.latents().repeat(rows);
+        let a = self.bcq.decode(obs_rep.clone(), tensor2(z, rows * n, latent, &device));
+        let a = self.bcq.perturb(obs_rep.clone(), a, phi);
+        let q = self.critic.forward(Tensor::cat(vec![obs_rep, a.clone()], 1));
+        (values(a), values(q))
+    }
+
+    /// Each state's candidate with the highest Q_1 (the first of ties).
+    pub fn select(&self, obs: Tensor<2>, phi: f32) -> Tensor<2> {
+        let [rows, _] = obs.dims();
+        let (n, ad, device) = (self.candidates, self.bcq.action_dim, obs.device());
+        let (actions, q) = self.candidates(obs, phi);
+        let mut out = Vec::with_capacity(rows * ad);
+        for (r, qs) in q.chunks(n).enumerate() {
+            let best = (0..n).fold(0, |b, k| if qs[k] > qs[b] { k } else { b });
+            out.extend_from_slice(&actions[(r * n + best) * ad..(r * n + best + 1) * ad]);
+        }
+        tensor2(out, rows, ad, &device)
+    }
+}
+
 /// A policy network as stored in a checkpoint.
 #[derive(Debug, Clone)]
 pub enum Actor {
     Gaussian(TanhGaussianActor),
     Bcq { net: BcqActor, phi: f32 },
+    /// BCQ acting by argmax of Q_1 over candidates.
+    BcqSelect { net: BcqSelectActor, phi: f32 },
 }
 
 impl Actor {
@@ -381,6 +445,7 @@ impl Actor {
         match self {
             Actor::Gaussian(a) => a.mean_action(obs),
             Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
+            Actor::BcqSelect { net, phi } => net.select(obs, *phi),
         }
     }
 
@@ -389,6 +454,7 @@ impl Actor {
         match self {
             Actor::Gaussian(a) => a.sample(obs, noise).0,
             Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
+            Actor::BcqSelect { net, phi } => net.select(obs, *phi),
         }
     }
 }
