@@ -1,11 +1,13 @@
 //! The offline algorithms' loss pieces on hand-computed cases (spec §6), and every algorithm
 //! running a few hundred updates on a tiny dataset without a non-finite value.
 
+use burn::tensor::{Tensor, TensorData};
 use offsafe::algorithms::awr::{Awr, AwrConfig, advantage_weights as awr_weights, td_lambda_returns};
 use offsafe::algorithms::bail::{Bail, BailConfig, augmented_returns, envelope_loss, mc_returns, select};
 use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq::{Bcq, BcqConfig, soft_clipped_max};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
+use offsafe::algorithms::bear::{Bear, BearConfig, MmdKernel, mmd};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
 use offsafe::algorithms::cpq::{AlphaForm, Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
@@ -314,6 +316,25 @@ fn bcq_backup_and_argmax_selection_match_hand_computed_values() {
     assert_eq!(values(net.select(obs, 0.05)), chosen);
 }
 
+/// BEAR's MMD by hand: two states, two samples each, against samples all at 0. With k = e^{−r}
+/// for r = ‖Δ‖₁/(2σ) or ‖Δ‖²/(2σ), σ = ½, and one sample at distance r from the other:
+///   k̄(x, x') = k̄(x, y) = (1 + e^{−r})/2,  k̄(y, y') = 1  →  MMD = √((1 − e^{−r})/2 + 10⁻⁶).
+#[test]
+fn bear_mmd_matches_hand_computed_values_for_both_kernels() {
+    let d = base_device();
+    let by_hand = |r: f64| ((1.0 - (-r).exp()) / 2.0 + 1e-6).sqrt();
+    let zeros = || Tensor::<3>::zeros([2, 2, 2], &d);
+    // State 0's second sample is (1, 1): ‖Δ‖₁ = 2, ‖Δ‖² = 2. State 1's is (2, 0): 2 and 4.
+    let x = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0], [2, 2, 2]), &d);
+    let lap = values(mmd(x.clone(), zeros(), MmdKernel::Laplacian, 0.5));
+    let gau = values(mmd(x.clone(), zeros(), MmdKernel::Gaussian, 0.5));
+    for (got, want) in [(lap[0], by_hand(2.0)), (lap[1], by_hand(2.0)), (gau[0], by_hand(2.0)), (gau[1], by_hand(4.0))] {
+        assert!(close(got as f64, want, 1e-5), "{got} vs {want}");
+    }
+    // The same samples on both sides give the floor √10⁻⁶.
+    assert!(close(values(mmd(x.clone(), x, MmdKernel::Laplacian, 0.5))[0] as f64, 1e-3, 1e-3));
+}
+
 fn tiny() -> Flat {
     let (od, ad) = (2, 2);
     let mut f = Flat {
@@ -449,6 +470,21 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
                     batch_size: 32,
                     sample_action_num: 3,
                     select_candidates: 4,
+                    ..Default::default()
+                },
+                0,
+            )),
+        ),
+        (
+            "bear",
+            Box::new(Bear::new(
+                &data,
+                BearConfig {
+                    hidden: h.clone(),
+                    vae_hidden: h.clone(),
+                    batch_size: 32,
+                    sample_action_num: 3,
+                    warmup_updates: 50,
                     ..Default::default()
                 },
                 0,
@@ -846,6 +882,7 @@ fn every_shipped_algorithm_config_parses() {
         let parsed: Result<(), String> = match name.as_str() {
             n if n.starts_with("bcq-lag") => parses::<BcqLagConfig>(path),
             n if n.starts_with("bcq") => parses::<BcqConfig>(path),
+            n if n.starts_with("bear") => parses::<BearConfig>(path),
             n if n.starts_with("c-crr") => parses::<CCrrConfig>(path),
             n if n.starts_with("coptidice") => parses::<CoptiDiceConfig>(path),
             n if n.starts_with("cpql") => parses::<CpqlConfig>(path),

@@ -1,5 +1,5 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
-//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ. Offline safe RL: BC-Safe (in
+//! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ, BEAR. Offline safe RL: BC-Safe (in
 //! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
 pub mod awr;
@@ -7,6 +7,7 @@ pub mod bail;
 pub mod bc;
 pub mod bcq;
 pub mod bcq_lag;
+pub mod bear;
 pub mod c_crr;
 pub mod coptidice;
 pub mod cpq;
@@ -65,6 +66,7 @@ const AT_LEAST_ONE: &[&str] = &[
     "row_blocks",
     "sample_action_num",
     "select_candidates",
+    "mmd_samples",
     "cql_n_actions",
     "n_step",
     "m_steps",

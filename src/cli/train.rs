@@ -7,6 +7,7 @@ use crate::algorithms::bail::{Bail, BailConfig};
 use crate::algorithms::bc::{self, Bc, BcConfig};
 use crate::algorithms::bcq::{Bcq, BcqConfig};
 use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
+use crate::algorithms::bear::{Bear, BearConfig};
 use crate::algorithms::c_crr::{CCrr, CCrrConfig};
 use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
 use crate::algorithms::cpq::{Cpq, CpqConfig};
@@ -41,6 +42,7 @@ pub enum OfflineAlgo {
     Bail,
     Bcq,
     BcqLag,
+    Bear,
     Cpq,
     Coptidice,
     CCrr,
@@ -208,6 +210,24 @@ pub fn build(
         OfflineAlgo::Bcq => {
             make(config, flat, |c: &BcqConfig| c.normalize_observations, |d, c| Ok(Bcq::new(d, c, seed)))
         }
+        OfflineAlgo::Bear => make(
+            config,
+            flat,
+            |c: &BearConfig| c.normalize_observations,
+            |d, c| {
+                let ok = |x: f64| x.is_finite() && x > 0.0;
+                if !(ok(c.mmd_sigma) && c.mmd_threshold.is_finite() && c.mmd_threshold >= 0.0) {
+                    return Err(Error::Invalid(format!(
+                        "bear: mmd_sigma = {} must be > 0 and mmd_threshold = {} ≥ 0",
+                        c.mmd_sigma, c.mmd_threshold
+                    )));
+                }
+                if !(c.log_alpha_max.is_finite() && c.log_alpha_max >= -5.0) {
+                    return Err(Error::Invalid(format!("bear: log_alpha_max = {} must be ≥ −5", c.log_alpha_max)));
+                }
+                Ok(Bear::new(d, c, seed))
+            },
+        ),
         OfflineAlgo::BcqLag => make(
             config,
             flat,
