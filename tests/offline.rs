@@ -8,6 +8,7 @@ use offsafe::algorithms::bc::{Bc, BcConfig, safe_transitions};
 use offsafe::algorithms::bcq::{Bcq, BcqConfig, soft_clipped_max};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use offsafe::algorithms::bear::{Bear, BearConfig, MmdKernel, mmd};
+use offsafe::algorithms::bear_lag::{BearLag, BearLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig, advantage_weights};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse, f_soft_chi};
 use offsafe::algorithms::cpq::{AlphaForm, Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
@@ -491,6 +492,23 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
             )),
         ),
         (
+            "bear-lag",
+            Box::new(BearLag::new(
+                &data,
+                BearLagConfig {
+                    hidden: h.clone(),
+                    vae_hidden: h.clone(),
+                    batch_size: 32,
+                    sample_action_num: 3,
+                    mmd_samples: 3,
+                    warmup_updates: 50,
+                    ..Default::default()
+                },
+                0,
+                budget,
+            )),
+        ),
+        (
             "bcq-lag",
             Box::new(BcqLag::new(
                 &data,
@@ -606,12 +624,28 @@ fn lagrange_multipliers_rise_when_the_data_is_costlier_than_the_budget() {
         0,
         budget,
     );
+    let mut bear = BearLag::new(
+        &data,
+        BearLagConfig {
+            hidden: h.clone(),
+            vae_hidden: h.clone(),
+            batch_size: 32,
+            num_q: 1,
+            sample_action_num: 3,
+            mmd_samples: 3,
+            ..Default::default()
+        },
+        0,
+        budget,
+    );
     let lambda0 = copti.lambda_raw;
     for _ in 0..100 {
         bcq.update(&data);
         copti.update(&data);
+        bear.update(&data);
     }
     assert!(bcq.pid.lambda > 0.0 && bcq.pid.integral > 0.0, "BCQ-Lag λ {}", bcq.pid.lambda);
+    assert!(bear.pid.lambda > 0.0 && bear.pid.integral > 0.0, "BEAR-Lag λ {}", bear.pid.lambda);
     assert!(copti.lambda_raw > lambda0, "COptiDICE λ_raw {lambda0} → {}", copti.lambda_raw);
     // A generous budget lets COptiDICE's λ fall.
     let mut loose = CoptiDice::new(
@@ -882,6 +916,7 @@ fn every_shipped_algorithm_config_parses() {
         let parsed: Result<(), String> = match name.as_str() {
             n if n.starts_with("bcq-lag") => parses::<BcqLagConfig>(path),
             n if n.starts_with("bcq") => parses::<BcqConfig>(path),
+            n if n.starts_with("bear-lag") => parses::<BearLagConfig>(path),
             n if n.starts_with("bear") => parses::<BearConfig>(path),
             n if n.starts_with("c-crr") => parses::<CCrrConfig>(path),
             n if n.starts_with("coptidice") => parses::<CoptiDiceConfig>(path),

@@ -1,6 +1,6 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
 //! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ, BEAR. Offline safe RL: BC-Safe (in
-//! `bc`), BCQ-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
+//! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE. `offline` holds what the offline ones share.
 
 pub mod awr;
 pub mod bail;
@@ -8,6 +8,7 @@ pub mod bc;
 pub mod bcq;
 pub mod bcq_lag;
 pub mod bear;
+pub mod bear_lag;
 pub mod c_crr;
 pub mod coptidice;
 pub mod cpq;

@@ -8,6 +8,7 @@ use crate::algorithms::bc::{self, Bc, BcConfig};
 use crate::algorithms::bcq::{Bcq, BcqConfig};
 use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use crate::algorithms::bear::{Bear, BearConfig};
+use crate::algorithms::bear_lag::{BearLag, BearLagConfig};
 use crate::algorithms::c_crr::{CCrr, CCrrConfig};
 use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
 use crate::algorithms::cpq::{Cpq, CpqConfig};
@@ -43,6 +44,7 @@ pub enum OfflineAlgo {
     Bcq,
     BcqLag,
     Bear,
+    BearLag,
     Cpq,
     Coptidice,
     CCrr,
@@ -56,7 +58,7 @@ impl OfflineAlgo {
 
     /// Safe algorithms optimize under an episode cost limit.
     pub fn is_safe(self) -> bool {
-        matches!(self, Self::BcSafe | Self::BcqLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce)
+        matches!(self, Self::BcSafe | Self::BcqLag | Self::BearLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce)
     }
 
     pub fn parse(name: &str) -> Result<Self> {
@@ -112,6 +114,14 @@ pub struct EvalArgs {
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
+}
+
+/// BEAR's kernel width must be positive and its MMD level non-negative.
+fn check_mmd(algo: &str, sigma: f64, threshold: f64) -> Result<()> {
+    if sigma.is_finite() && sigma > 0.0 && threshold.is_finite() && threshold >= 0.0 {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!("{algo}: mmd_sigma = {sigma} must be > 0 and mmd_threshold = {threshold} ≥ 0")))
 }
 
 /// The algorithm named by `algo` with its hyperparameters (TOML file or defaults) on `flat`;
@@ -215,17 +225,21 @@ pub fn build(
             flat,
             |c: &BearConfig| c.normalize_observations,
             |d, c| {
-                let ok = |x: f64| x.is_finite() && x > 0.0;
-                if !(ok(c.mmd_sigma) && c.mmd_threshold.is_finite() && c.mmd_threshold >= 0.0) {
-                    return Err(Error::Invalid(format!(
-                        "bear: mmd_sigma = {} must be > 0 and mmd_threshold = {} ≥ 0",
-                        c.mmd_sigma, c.mmd_threshold
-                    )));
-                }
+                check_mmd("bear", c.mmd_sigma, c.mmd_threshold)?;
                 if !(c.log_alpha_max.is_finite() && c.log_alpha_max >= -5.0) {
                     return Err(Error::Invalid(format!("bear: log_alpha_max = {} must be ≥ −5", c.log_alpha_max)));
                 }
                 Ok(Bear::new(d, c, seed))
+            },
+        ),
+        OfflineAlgo::BearLag => make(
+            config,
+            flat,
+            |c: &BearLagConfig| c.normalize_observations,
+            |d, c| {
+                check_mmd("bear-lag", c.mmd_sigma, c.mmd_threshold)?;
+                let b = budget(c.gamma, d)?;
+                Ok(BearLag::new(d, c, seed, b))
             },
         ),
         OfflineAlgo::BcqLag => make(
