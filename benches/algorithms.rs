@@ -5,8 +5,15 @@
 
 use std::time::Instant;
 
+// The binary's allocator, so updates are timed as `offsafe train` runs them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use offsafe::algorithms::bc::{Bc, BcConfig};
+use offsafe::algorithms::bcq::{Bcq, BcqConfig};
 use offsafe::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
+use offsafe::algorithms::bear::{Bear, BearConfig};
+use offsafe::algorithms::bear_lag::{BearLag, BearLagConfig};
 use offsafe::algorithms::c_crr::{CCrr, CCrrConfig};
 use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
 use offsafe::algorithms::cpq::{Cpq, CpqConfig};
@@ -56,7 +63,7 @@ fn main() {
         return;
     }
     let secs = std::env::var("OFFSAFE_BENCH_SECS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
-    let cases: [(&str, bool, Make); 12] = [
+    let cases: [(&str, bool, Make); 15] = [
         ("BC", false, |d| Box::new(Bc::new(d, BcConfig::default(), 0, None))),
         ("BC, 2 row blocks", false, |d| {
             Box::new(Bc::new(d, BcConfig { row_blocks: 2, ..BcConfig::default() }, 0, None))
@@ -65,8 +72,11 @@ fn main() {
         ("CQL (CORL sizes)", false, |d| Box::new(Cql::new(d, CqlConfig::default(), 0))),
         ("CPQL (n = 5)", false, |d| Box::new(Cpql::new(d, CpqlConfig::default(), 0))),
         ("IQL", false, |d| Box::new(Iql::new(d, IqlConfig::default(), 0, 1_000_000))),
+        ("BCQ", false, |d| Box::new(Bcq::new(d, BcqConfig::default(), 0))),
+        ("BEAR", false, |d| Box::new(Bear::new(d, BearConfig::default(), 0))),
         ("BC-Safe", true, |d| Box::new(Bc::new(d, BcConfig::default(), 0, None))),
         ("BCQ-Lag", true, |d| Box::new(BcqLag::new(d, BcqLagConfig::default(), 0, Budget::new(20.0, 0.99, 500)))),
+        ("BEAR-Lag", true, |d| Box::new(BearLag::new(d, BearLagConfig::default(), 0, Budget::new(20.0, 0.99, 500)))),
         ("CPQ", true, |d| Box::new(Cpq::new(d, CpqConfig::default(), 0, Budget::new(20.0, 0.99, 500)))),
         ("COptiDICE", true, |d| {
             Box::new(CoptiDice::new(d, CoptiDiceConfig::default(), 0, Budget::new(20.0, 0.99, 500)))
