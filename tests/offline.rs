@@ -329,7 +329,8 @@ fn bear_mmd_matches_hand_computed_values_for_both_kernels() {
     let x = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0], [2, 2, 2]), &d);
     let lap = values(mmd(x.clone(), zeros(), MmdKernel::Laplacian, 0.5));
     let gau = values(mmd(x.clone(), zeros(), MmdKernel::Gaussian, 0.5));
-    for (got, want) in [(lap[0], by_hand(2.0)), (lap[1], by_hand(2.0)), (gau[0], by_hand(2.0)), (gau[1], by_hand(4.0))] {
+    for (got, want) in [(lap[0], by_hand(2.0)), (lap[1], by_hand(2.0)), (gau[0], by_hand(2.0)), (gau[1], by_hand(4.0))]
+    {
         assert!(close(got as f64, want, 1e-5), "{got} vs {want}");
     }
     // The same samples on both sides give the floor √10⁻⁶.

@@ -22,7 +22,9 @@ use serde::{Deserialize, Serialize};
 
 use super::offline::{OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar};
 use crate::nn::checkpoint::ActorKind;
-use crate::nn::{Actor, BcqActor, BcqSelectActor, EnsembleAdam, Mlp, QEnsemble, Vae, base_device, tensor2, train_device};
+use crate::nn::{
+    Actor, BcqActor, BcqSelectActor, EnsembleAdam, Mlp, QEnsemble, Vae, base_device, tensor2, train_device,
+};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]

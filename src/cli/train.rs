@@ -58,7 +58,10 @@ impl OfflineAlgo {
 
     /// Safe algorithms optimize under an episode cost limit.
     pub fn is_safe(self) -> bool {
-        matches!(self, Self::BcSafe | Self::BcqLag | Self::BearLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce)
+        matches!(
+            self,
+            Self::BcSafe | Self::BcqLag | Self::BearLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce
+        )
     }
 
     pub fn parse(name: &str) -> Result<Self> {

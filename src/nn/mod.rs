@@ -435,9 +435,15 @@ impl BcqSelectActor {
 #[derive(Debug, Clone)]
 pub enum Actor {
     Gaussian(TanhGaussianActor),
-    Bcq { net: BcqActor, phi: f32 },
+    Bcq {
+        net: BcqActor,
+        phi: f32,
+    },
     /// BCQ acting by argmax of Q_1 over candidates.
-    BcqSelect { net: BcqSelectActor, phi: f32 },
+    BcqSelect {
+        net: BcqSelectActor,
+        phi: f32,
+    },
 }
 
 impl Actor {
