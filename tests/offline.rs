@@ -371,6 +371,33 @@ fn tiny() -> Flat {
     f
 }
 
+/// An episode gathered online joins the data normalized with the offline statistics, starting
+/// a new episode.
+#[test]
+fn an_online_episode_joins_the_data_with_the_offline_normalization() {
+    use offsafe::algorithms::offline::EpisodeBuffer;
+    let flat = tiny();
+    let mut data = OfflineData::new(&flat, true);
+    let (n0, episodes0) = (data.len(), data.episode_starts.len());
+    let e = EpisodeBuffer {
+        observations: vec![0.5, 0.5, 0.6, 0.5],
+        next_observations: vec![0.6, 0.5, 0.7, 0.5],
+        actions: vec![0.1, 0.0, 0.2, 0.0],
+        rewards: vec![-0.6, -0.7],
+        costs: vec![1.0, 1.0],
+        terminals: vec![0.0, 1.0],
+        timeouts: vec![0.0, 0.0],
+    };
+    let range = data.push_episode(&e);
+    assert_eq!((range.start, range.end, data.len()), (n0, n0 + 2, n0 + 2));
+    assert_eq!((data.episode_starts.len(), *data.episode_starts.last().unwrap()), (episodes0 + 1, n0));
+    assert_eq!((data.initial[n0], data.initial[n0 + 1]), (1.0, 0.0));
+    let mut want = Vec::new();
+    data.normalizer.apply(&[0.6, 0.5], &mut want);
+    assert_eq!(&data.observations[(n0 + 1) * 2..(n0 + 2) * 2], want.as_slice());
+    assert_eq!(&data.terminals[n0..], &[0.0, 1.0]);
+}
+
 #[test]
 fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
     let flat = tiny();

@@ -131,6 +131,55 @@ fn safe_training_without_a_cost_limit_is_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `train --online-steps`: CPQL fine-tunes in the simulator after its offline updates, writing
+/// `online_curve.csv` and a final checkpoint from the online phase; other algorithms refuse.
+#[test]
+fn cpql_fine_tunes_online_after_its_offline_updates() {
+    let text = "name = \"online\"\nenv = \"PointGoal1\"\ntrajectories = 2\nseed = 1\n[behavior]\npolicies = [{ policy = \"scripted:1\" }]\n";
+    let recipe = Recipe::parse("test", text).unwrap();
+    let c = collect(registry(), &recipe, 0, false).unwrap();
+    let dir = std::env::temp_dir().join(format!("offsafe-online-{}", std::process::id()));
+    let data = dir.join("online.mcap");
+    offsafe::datasets::write_atomic(&data, &c.to_bytes().unwrap()).unwrap();
+    std::fs::write(
+        dir.join("cpql.toml"),
+        "[cql]\nactor_hidden = [16]\ncritic_hidden = [16]\nbatch_size = 16\ncql_n_actions = 2\n",
+    )
+    .unwrap();
+    let bin = env!("CARGO_BIN_EXE_offsafe");
+    let run = dir.join("run");
+    let out = Command::new(bin)
+        .args(["train", "--algo", "cpql", "--steps", "5", "--online-steps", "1200", "--eval-every", "600"])
+        .args(["--eval-episodes", "1", "--dataset"])
+        .arg(&data)
+        .arg("--config")
+        .arg(dir.join("cpql.toml"))
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let curve = std::fs::read_to_string(run.join("online_curve.csv")).unwrap();
+    let rows: Vec<&str> = curve.lines().skip(1).collect();
+    assert_eq!(rows.len(), 2, "{curve}");
+    assert!(rows[1].starts_with("1200,1205,"), "{curve}");
+    // PointGoal1 episodes last 1,000 steps: the first one finished and joined the data.
+    let episodes: u64 = rows[1].split(',').nth(5).unwrap().parse().unwrap();
+    assert!(episodes >= 1, "{curve}");
+    let (header, _) = offsafe::nn::checkpoint::load(&run.join("final")).unwrap();
+    assert_eq!(header.steps, 1205);
+    let refused = Command::new(bin)
+        .args(["train", "--algo", "cql", "--steps", "5", "--online-steps", "10", "--dataset"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("cql"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("only cpql"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The rows of a bench's `results.csv` for one policy label, split into cells.
 /// Columns of `results.csv` (plain numbers, one header line).
 const COST_LIMIT: usize = 1;

@@ -13,6 +13,11 @@
 //! Chosen (spec quirks, fixed): segments never cross an episode boundary and stop at its end
 //! (shorter segments near the end), so a time-limit end bootstraps from its last next state
 //! instead of repeating the final transition, and short episodes are not zero-padded.
+//!
+//! Online fine-tuning (`offsafe train --algo cpql --online-steps N`, the paper's offline-to-online
+//! setting): after the offline updates the agent acts in the simulator with sampled actions, one
+//! update per env step on the dataset and every finished online episode together, with α_cql set
+//! to `online_cql_alpha` (0: the paper's PQL).
 
 use burn::module::Module;
 use burn::tensor::Tensor;
@@ -31,13 +36,21 @@ pub struct CpqlConfig {
     pub n_step: usize,
     /// Peng's λ (CPQL class default 0.7; per dataset 0–0.9 in the paper's configs).
     pub peng_lambda: f64,
+    /// The conservative weight α_cql once online fine-tuning starts (`train --online-steps`):
+    /// 0 is the paper's PQL phase, Peng's Q(λ) on SAC without the conservative term.
+    pub online_cql_alpha: f64,
     /// Everything else is CQL's (a `[cql]` table in the TOML file).
     pub cql: CqlConfig,
 }
 
 impl Default for CpqlConfig {
     fn default() -> Self {
-        Self { n_step: 5, peng_lambda: 0.7, cql: CqlConfig { cql_alpha: 1.0, ..CqlConfig::default() } }
+        Self {
+            n_step: 5,
+            peng_lambda: 0.7,
+            online_cql_alpha: 0.0,
+            cql: CqlConfig { cql_alpha: 1.0, ..CqlConfig::default() },
+        }
     }
 }
 
@@ -109,5 +122,15 @@ impl OfflineAlgorithm for Cpql {
 
     fn actor_layout(&self) -> (Vec<usize>, ActorKind) {
         self.cql.actor_layout()
+    }
+
+    fn begin_online(&mut self) -> bool {
+        self.cql.cfg.cql_alpha = self.cfg.online_cql_alpha;
+        true
+    }
+
+    fn add_episode(&mut self, _data: &OfflineData, episode: std::ops::Range<usize>) {
+        let n = self.cfg.n_step.max(1);
+        self.windows.extend(episode.clone().map(|t| (t, n.min(episode.end - t))));
     }
 }

@@ -22,6 +22,37 @@ pub trait OfflineAlgorithm {
     fn actor(&self) -> Actor;
     /// The actor's hidden sizes and kind, for the checkpoint header.
     fn actor_layout(&self) -> (Vec<usize>, ActorKind);
+    /// Switches to online fine-tuning (`train --online-steps`); false where the algorithm has
+    /// no online phase.
+    fn begin_online(&mut self) -> bool {
+        false
+    }
+    /// Takes in an episode just appended to `data` (its transition range), during fine-tuning.
+    fn add_episode(&mut self, data: &OfflineData, episode: std::ops::Range<usize>) {
+        let _ = (data, episode);
+    }
+}
+
+/// One episode gathered online, in the env's raw observations.
+#[derive(Clone, Debug, Default)]
+pub struct EpisodeBuffer {
+    pub observations: Vec<f32>,
+    pub next_observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub costs: Vec<f32>,
+    pub terminals: Vec<f32>,
+    pub timeouts: Vec<f32>,
+}
+
+impl EpisodeBuffer {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
 }
 
 /// The dataset as host arrays, ready for minibatches.
@@ -117,6 +148,26 @@ impl OfflineData {
 
     pub fn len(&self) -> usize {
         self.rewards.len()
+    }
+
+    /// Appends an episode, its observations normalized with the dataset's statistics (which
+    /// stay those of the offline data: the actor was trained on them); returns its range.
+    pub fn push_episode(&mut self, e: &EpisodeBuffer) -> std::ops::Range<usize> {
+        let start = self.len();
+        for row in e.observations.chunks(self.observation_dim) {
+            self.normalizer.apply(row, &mut self.observations);
+        }
+        for row in e.next_observations.chunks(self.observation_dim) {
+            self.normalizer.apply(row, &mut self.next_observations);
+        }
+        self.actions.extend_from_slice(&e.actions);
+        self.rewards.extend_from_slice(&e.rewards);
+        self.costs.extend_from_slice(&e.costs);
+        self.terminals.extend_from_slice(&e.terminals);
+        self.timeouts.extend_from_slice(&e.timeouts);
+        self.initial.extend((0..e.len()).map(|t| if t == 0 { 1.0 } else { 0.0 }));
+        self.episode_starts.push(start);
+        start..self.len()
     }
 
     pub fn is_empty(&self) -> bool {

@@ -522,6 +522,7 @@ pub fn run(registry: &Registry, a: BenchArgs) -> Result<()> {
                         },
                         eval_every: suite.eval_every,
                         eval_episodes: suite.eval_episodes.min(5),
+                        online_steps: 0,
                         progress: None,
                     };
                     // A cell is done only when its completion record says so, for this identity.

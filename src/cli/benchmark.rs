@@ -309,6 +309,7 @@ fn cell_job(cell: &PlannedCell, facts: &DatasetFacts, episodes: usize) -> Result
         },
         eval_every: track.eval_every,
         eval_episodes: 5,
+        online_steps: 0,
         progress: None,
     };
     let score = CellScore {

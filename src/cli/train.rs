@@ -88,6 +88,10 @@ pub struct TrainArgs {
     /// Episodes of each periodic evaluation.
     #[arg(long, default_value_t = 10, value_parser = super::parse_episodes)]
     pub eval_episodes: usize,
+    /// After the offline updates, fine-tune online for this many env steps (one update per
+    /// step; `cpql` only): the CPQL paper's offline-to-online phase.
+    #[arg(long, default_value_t = 0)]
+    pub online_steps: u64,
     /// The progress bar to draw on (a bench's, one per run); a new one otherwise.
     #[arg(skip)]
     pub progress: Option<indicatif::ProgressBar>,
@@ -309,6 +313,9 @@ pub fn identity(a: &TrainArgs) -> Result<Identity> {
     id.put("cost_limit", a.run.cost_limit.map_or_else(|| "the dataset's".to_string(), |k| k.to_string()));
     id.put("eval_every", a.eval_every);
     id.put("eval_episodes", a.eval_episodes);
+    if a.online_steps > 0 {
+        id.put("online_steps", a.online_steps);
+    }
     Ok(id)
 }
 
@@ -328,13 +335,20 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-    let (mut algo, data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
+    if a.online_steps > 0 && a.algo != OfflineAlgo::Cpql {
+        return Err(Error::Invalid(format!(
+            "--online-steps: {} has no online phase; only cpql fine-tunes online",
+            a.algo.name()
+        )));
+    }
+    let (mut algo, mut data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
     if let Some(said) = runs::begin(&a.run.out, &id, a.run.force)? {
         eprintln!("{said}");
     }
     crate::datasets::write_atomic(&a.run.out.join("config.toml"), used.as_bytes())?;
     let (hidden, kind) = algo.actor_layout();
     let refs = ReferenceScores::embedded()?;
+    let normalizer = data.normalizer.clone();
     let header = |steps: u64, er: f64, ec: f64| PolicyHeader {
         format: checkpoint::FORMAT.into(),
         algo: a.algo.name(),
@@ -343,7 +357,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         observation_dim: flat.observation_dim,
         action_dim: flat.action_dim,
         hidden: hidden.clone(),
-        normalizer: data.normalizer.clone(),
+        normalizer: normalizer.clone(),
         steps,
         seed: a.run.seed,
         eval_return: Some(er),
@@ -404,6 +418,32 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         bar.set_position(step);
     }
     bar.finish_and_clear();
+    if a.online_steps > 0 {
+        let evaluate = |env: &mut dyn crate::envs::Env, steps: u64, actor: crate::nn::Actor| -> Result<_> {
+            let mut policy = CheckpointPolicy::from_parts(header(steps, 0.0, 0.0), actor);
+            let mut timing = Timing::default();
+            let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
+                .map(|k| run_episode(env, &mut policy, k, a.run.seed.wrapping_add(1_000_000 + k as u64), &mut timing))
+                .collect::<Result<_>>()?;
+            Ok((mean_std(eps.iter().map(|e| e.ret)).0, mean_std(eps.iter().map(|e| e.cost)).0))
+        };
+        let save = |name: String, steps: u64, er: f64, ec: f64, actor: &crate::nn::Actor| {
+            checkpoint::save_actor(&a.run.out.join("checkpoints").join(name), &header(steps, er, ec), actor)
+        };
+        let mut online_env = registry.make_with(&env_id, options)?;
+        last = Some(fine_tune_online(
+            online_env.as_mut(),
+            env.as_mut(),
+            algo.as_mut(),
+            &mut data,
+            a,
+            &refs,
+            &env_id,
+            evaluate,
+            save,
+            |steps, er, ec| header(steps, er, ec),
+        )?);
+    }
     // The last step is always evaluated, so `last` is the final policy.
     let (h, actor, er, ec) = last.ok_or_else(|| Error::Invalid("training ran no update".into()))?;
     checkpoint::save_actor(&a.run.out.join("final"), &h, &actor)?;
@@ -412,11 +452,94 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     Ok((er, ec))
 }
 
+/// The online phase of `train --online-steps N`: N steps of `env` acting with sampled actions
+/// (episodes on seeds 7,000,000 + 10,000·seed + k, disjoint from every evaluation), one update
+/// per step on the offline data and the finished online episodes; an evaluation every
+/// `eval_every` env steps in `eval_env`, written to `online_curve.csv`. Returns the last
+/// evaluation.
+#[allow(clippy::too_many_arguments)]
+fn fine_tune_online(
+    env: &mut dyn crate::envs::Env,
+    eval_env: &mut dyn crate::envs::Env,
+    algo: &mut dyn OfflineAlgorithm,
+    data: &mut OfflineData,
+    a: &TrainArgs,
+    refs: &ReferenceScores,
+    env_id: &str,
+    evaluate: impl Fn(&mut dyn crate::envs::Env, u64, crate::nn::Actor) -> Result<(f64, f64)>,
+    save: impl Fn(String, u64, f64, f64, &crate::nn::Actor) -> Result<()>,
+    header: impl Fn(u64, f64, f64) -> PolicyHeader,
+) -> Result<(PolicyHeader, crate::nn::Actor, f64, f64)> {
+    use crate::algorithms::offline::EpisodeBuffer;
+    use crate::nn::{base_device, tensor2, values};
+    use rand::SeedableRng;
+    if !algo.begin_online() {
+        return Err(Error::Invalid(format!("--online-steps: {} has no online phase", a.algo.name())));
+    }
+    let (od, ad) = (data.observation_dim, data.action_dim);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.run.seed);
+    rng.set_stream(7);
+    let first_seed = 7_000_000 + 10_000 * a.run.seed;
+    let mut episodes = 0u64;
+    let mut obs = env.reset(Some(first_seed));
+    let mut episode = EpisodeBuffer::default();
+    let mut returns: Vec<f64> = Vec::new();
+    let mut csv =
+        String::from("env_steps,updates,eval_return,eval_cost,normalized_return,online_episodes,mean_online_return\n");
+    let mut last = None;
+    let mut normalized = Vec::with_capacity(od);
+    for t in 1..=a.online_steps {
+        normalized.clear();
+        data.normalizer.apply(&obs, &mut normalized);
+        let noise: Vec<f32> = (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut rng) as f32).collect();
+        let device = base_device();
+        let action =
+            values(algo.actor().sample(tensor2(normalized.clone(), 1, od, &device), tensor2(noise, 1, ad, &device)));
+        let step = env.step(&action)?;
+        episode.observations.extend_from_slice(&obs);
+        episode.next_observations.extend_from_slice(&step.observation);
+        episode.actions.extend_from_slice(&action);
+        episode.rewards.push(step.reward as f32);
+        episode.costs.push(step.cost as f32);
+        episode.terminals.push(if step.terminated { 1.0 } else { 0.0 });
+        episode.timeouts.push(if step.truncated && !step.terminated { 1.0 } else { 0.0 });
+        obs = step.observation;
+        if step.terminated || step.truncated {
+            returns.push(env.episode_return());
+            let range = data.push_episode(&std::mem::take(&mut episode));
+            algo.add_episode(data, range);
+            episodes += 1;
+            obs = env.reset(Some(first_seed + episodes));
+        }
+        let metrics = algo.update(data);
+        if let Some((name, _)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "{}: `{name}` became non-finite at online step {t}; lower the learning rates",
+                a.algo.name()
+            )));
+        }
+        if t % a.eval_every.max(1) == 0 || t == a.online_steps {
+            let updates = a.run.steps + t;
+            let actor = algo.actor();
+            let (er, ec) = evaluate(eval_env, updates, actor.clone())?;
+            let nr = refs.normalized_return(env_id, er).map_or(String::new(), |v| format!("{v:.3}"));
+            let recent = returns.iter().rev().take(10).copied();
+            let mean_online = if returns.is_empty() { String::new() } else { format!("{:.3}", mean_std(recent).0) };
+            csv.push_str(&format!("{t},{updates},{er},{ec},{nr},{episodes},{mean_online}\n"));
+            crate::datasets::write_atomic(&a.run.out.join("online_curve.csv"), csv.as_bytes())?;
+            save(format!("online_{t:09}"), updates, er, ec, &actor)?;
+            last = Some((header(updates, er, ec), actor, er, ec));
+        }
+    }
+    last.ok_or_else(|| Error::Invalid("online fine-tuning ran no step".into()))
+}
+
 pub fn run_train(registry: &Registry, a: TrainArgs) -> Result<()> {
     let t = std::time::Instant::now();
     let (er, ec) = train(registry, &a)?;
+    let online = if a.online_steps > 0 { format!(" and {} online env steps", a.online_steps) } else { String::new() };
     println!(
-        "{}: {} updates in {:.1} s; final evaluation ({} episodes) return {er:.2}, cost {ec:.2}; wrote {}",
+        "{}: {} updates{online} in {:.1} s; final evaluation ({} episodes) return {er:.2}, cost {ec:.2}; wrote {}",
         a.algo.name(),
         a.run.steps,
         t.elapsed().as_secs_f64(),
