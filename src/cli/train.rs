@@ -441,7 +441,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
             &env_id,
             evaluate,
             save,
-            &header,
+            header,
         )?);
     }
     // The last step is always evaluated, so `last` is the final policy.
