@@ -375,18 +375,20 @@ fn tiny() -> Flat {
 /// a new episode.
 #[test]
 fn an_online_episode_joins_the_data_with_the_offline_normalization() {
-    use offsafe::algorithms::offline::EpisodeBuffer;
     let flat = tiny();
     let mut data = OfflineData::new(&flat, true);
     let (n0, episodes0) = (data.len(), data.episode_starts.len());
-    let e = EpisodeBuffer {
+    let e = Flat {
+        observation_dim: 2,
+        action_dim: 2,
         observations: vec![0.5, 0.5, 0.6, 0.5],
         next_observations: vec![0.6, 0.5, 0.7, 0.5],
         actions: vec![0.1, 0.0, 0.2, 0.0],
         rewards: vec![-0.6, -0.7],
         costs: vec![1.0, 1.0],
-        terminals: vec![0.0, 1.0],
-        timeouts: vec![0.0, 0.0],
+        terminals: vec![0, 1],
+        timeouts: vec![0, 0],
+        episode_starts: vec![0],
     };
     let range = data.push_episode(&e);
     assert_eq!((range.start, range.end, data.len()), (n0, n0 + 2, n0 + 2));

@@ -20,7 +20,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar, vae_step};
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{
     Actor, BcqActor, BcqSelectActor, EnsembleAdam, Mlp, QEnsemble, Vae, base_device, tensor2, train_device,
@@ -142,10 +142,8 @@ impl OfflineAlgorithm for Bcq {
         let b = data.batch(&idx, rs, 1.0, false, &device);
 
         // 1. VAE.
-        let noise = normal(&mut self.rng, bsz, self.vae.latent_dim, &device);
-        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
-        let vae_loss_value = scalar(vae_loss.clone());
-        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+        let vae_loss_value =
+            vae_step(&mut self.vae, &mut self.vae_opt, self.cfg.vae_lr, self.cfg.beta_kl, &mut self.rng, &b);
 
         // 2. Critics on the candidates' soft clipped double-Q backup (plain device).
         let tb = data.batch(&idx, rs, 1.0, false, &base);

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::bcq::{perturb, propose, soft_clipped_max};
 use super::offline::{
-    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, regress_both, repeat_rows, scalar,
+    Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, regress_both, repeat_rows, scalar, vae_step,
 };
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, BcqActor, EnsembleAdam, Mlp, QEnsemble, Vae, base_device, tensor2, train_device};
@@ -159,10 +159,8 @@ impl OfflineAlgorithm for BcqLag {
         let b = data.batch(&idx, rs, cs, dt, &device);
 
         // 1. VAE.
-        let noise = normal(&mut self.rng, bsz, self.latent_dim, &device);
-        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
-        let vae_loss_value = scalar(vae_loss.clone());
-        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+        let vae_loss_value =
+            vae_step(&mut self.vae, &mut self.vae_opt, self.cfg.vae_lr, self.cfg.beta_kl, &mut self.rng, &b);
 
         // 2–3. Reward and cost critics on the candidates' soft clipped double-Q backup.
         let tb = data.batch(&idx, rs, cs, dt, &base);

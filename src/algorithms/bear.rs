@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ScalarAdam;
 use super::bcq::soft_clipped_max;
-use super::offline::{OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar};
+use super::offline::{OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar, vae_step};
 use crate::envs::locomotion::standard_normal;
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
@@ -127,6 +127,16 @@ pub fn clipped_raw_samples(actor: &TanhGaussianActor, obs_rep: Tensor<2>, noise:
     mean + log_std.exp() * noise.clamp(-0.5, 0.5)
 }
 
+/// N raw (pre-tanh) decoder samples per state of `idx`, latents N(0, I) clipped to ±0.5 drawn
+/// from `rng`, on the plain device and uploaded detached: [B, N, d] on the training device.
+pub fn raw_decoder_samples(rng: &mut ChaCha8Rng, vae: &Vae, data: &OfflineData, idx: &[usize], n: usize) -> Tensor<3> {
+    let (base, bsz, ad) = (base_device(), idx.len(), data.action_dim);
+    let z = normal(rng, bsz * n, vae.latent_dim, &base).clamp(-0.5, 0.5);
+    let obs_rep = repeat_rows(data.observations_at(idx, &base), n);
+    let raw = vae.decoder.valid().forward(Tensor::cat(vec![obs_rep, z], 1));
+    tensor2(host(raw), bsz * n, ad, &train_device()).reshape([bsz, n, ad])
+}
+
 pub struct Bear {
     pub cfg: BearConfig,
     vae: Vae,
@@ -181,10 +191,8 @@ impl OfflineAlgorithm for Bear {
         let b = data.batch(&idx, rs, 1.0, false, &device);
 
         // 1. VAE.
-        let noise = normal(&mut self.rng, bsz, self.vae.latent_dim, &device);
-        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
-        let vae_loss_value = scalar(vae_loss.clone());
-        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+        let vae_loss_value =
+            vae_step(&mut self.vae, &mut self.vae_opt, self.cfg.vae_lr, self.cfg.beta_kl, &mut self.rng, &b);
 
         // 2. Critics on the target actor's samples, soft clipped double-Q, max over the M.
         let tb = data.batch(&idx, rs, 1.0, false, &base);
@@ -200,10 +208,7 @@ impl OfflineAlgorithm for Bear {
 
         // 3. Actor: the MMD to the VAE's raw samples (detached), then the critics' value.
         let obs_rep = repeat_rows(b.obs.clone(), n);
-        let z = normal(&mut self.rng, bsz * n, self.vae.latent_dim, &base).clamp(-0.5, 0.5);
-        let obs_rep_base = repeat_rows(data.observations_at(&idx, &base), n);
-        let raw_data = self.vae.decoder.valid().forward(Tensor::cat(vec![obs_rep_base, z], 1));
-        let raw_data = tensor2(host(raw_data), bsz * n, ad, &device).reshape([bsz, n, ad]);
+        let raw_data = raw_decoder_samples(&mut self.rng, &self.vae, data, &idx, n);
         let noise = normal(&mut self.rng, bsz * n, ad, &device);
         let raw_actor = clipped_raw_samples(&self.actor, obs_rep.clone(), noise);
         let sigma = self.cfg.mmd_sigma as f32;

@@ -16,15 +16,15 @@
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, ModuleOptimizer};
-use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::bcq::soft_clipped_max;
-use super::bear::{MmdKernel, mmd};
+use super::bear::{MmdKernel, mmd, raw_decoder_samples};
 use super::offline::{
     Budget, OfflineAlgorithm, OfflineData, PidLagrangian, descend, host, normal, regress_both, repeat_rows, scalar,
+    vae_step,
 };
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
@@ -160,10 +160,8 @@ impl OfflineAlgorithm for BearLag {
         let b = data.batch(&idx, rs, cs, dt, &device);
 
         // 1. VAE.
-        let noise = normal(&mut self.rng, bsz, self.vae.latent_dim, &device);
-        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
-        let vae_loss_value = scalar(vae_loss.clone());
-        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+        let vae_loss_value =
+            vae_step(&mut self.vae, &mut self.vae_opt, self.cfg.vae_lr, self.cfg.beta_kl, &mut self.rng, &b);
 
         // 2. Reward and cost critics on the target actor's samples at s'.
         let tb = data.batch(&idx, rs, cs, dt, &base);
@@ -188,10 +186,7 @@ impl OfflineAlgorithm for BearLag {
         (self.critic, self.cost_critic) = (critic, cost_critic);
 
         // 3. Actor: MMD to the VAE's raw samples (detached), values at the first sample.
-        let z = normal(&mut self.rng, bsz * n, self.vae.latent_dim, &base).clamp(-0.5, 0.5);
-        let obs_rep_base = repeat_rows(data.observations_at(&idx, &base), n);
-        let raw_data = self.vae.decoder.valid().forward(Tensor::cat(vec![obs_rep_base, z], 1));
-        let raw_data = tensor2(host(raw_data), bsz * n, ad, &device).reshape([bsz, n, ad]);
+        let raw_data = raw_decoder_samples(&mut self.rng, &self.vae, data, &idx, n);
         let (mean, log_std) = self.actor.mean_log_std(repeat_rows(b.obs.clone(), n));
         let raw_actor = mean + log_std.exp() * normal(&mut self.rng, bsz * n, ad, &device);
         let raw_actor = raw_actor.reshape([bsz, n, ad]);

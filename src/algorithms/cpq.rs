@@ -39,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::offline::{
-    Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar, sum_mse,
+    Budget, OfflineAlgorithm, OfflineData, descend, host, normal, regress, repeat_rows, scalar, sum_mse, vae_step,
 };
 use crate::nn::checkpoint::ActorKind;
 use crate::nn::{Actor, EnsembleAdam, QEnsemble, TanhGaussianActor, Vae, base_device, tensor2, train_device};
@@ -230,10 +230,8 @@ impl OfflineAlgorithm for Cpq {
         let b = data.batch(&idx, rs, cs, dt, &device);
 
         // VAE.
-        let noise = normal(&mut self.rng, bsz, 2 * ad, &device);
-        let vae_loss = self.vae.loss(b.obs.clone(), b.actions.clone(), noise, self.cfg.beta_kl);
-        let vae_loss_value = scalar(vae_loss.clone());
-        self.vae = descend(&mut self.vae_opt, self.cfg.vae_lr, self.vae.clone(), vae_loss, None);
+        let vae_loss_value =
+            vae_step(&mut self.vae, &mut self.vae_opt, self.cfg.vae_lr, self.cfg.beta_kl, &mut self.rng, &b);
 
         // Targets: unsafe successors contribute no future reward.
         let tb = data.batch(&idx, rs, cs, dt, &base);

@@ -124,9 +124,12 @@ impl OfflineAlgorithm for Cpql {
         self.cql.actor_layout()
     }
 
-    fn begin_online(&mut self) -> bool {
-        self.cql.cfg.cql_alpha = self.cfg.online_cql_alpha;
+    fn fine_tunes_online(&self) -> bool {
         true
+    }
+
+    fn begin_online(&mut self) {
+        self.cql.cfg.cql_alpha = self.cfg.online_cql_alpha;
     }
 
     fn add_episode(&mut self, _data: &OfflineData, episode: std::ops::Range<usize>) {

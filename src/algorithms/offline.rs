@@ -22,36 +22,15 @@ pub trait OfflineAlgorithm {
     fn actor(&self) -> Actor;
     /// The actor's hidden sizes and kind, for the checkpoint header.
     fn actor_layout(&self) -> (Vec<usize>, ActorKind);
-    /// Switches to online fine-tuning (`train --online-steps`); false where the algorithm has
-    /// no online phase.
-    fn begin_online(&mut self) -> bool {
+    /// Whether the algorithm has an online phase (`train --online-steps`).
+    fn fine_tunes_online(&self) -> bool {
         false
     }
+    /// Switches to online fine-tuning (called only where [`Self::fine_tunes_online`]).
+    fn begin_online(&mut self) {}
     /// Takes in an episode just appended to `data` (its transition range), during fine-tuning.
     fn add_episode(&mut self, data: &OfflineData, episode: std::ops::Range<usize>) {
         let _ = (data, episode);
-    }
-}
-
-/// One episode gathered online, in the env's raw observations.
-#[derive(Clone, Debug, Default)]
-pub struct EpisodeBuffer {
-    pub observations: Vec<f32>,
-    pub next_observations: Vec<f32>,
-    pub actions: Vec<f32>,
-    pub rewards: Vec<f32>,
-    pub costs: Vec<f32>,
-    pub terminals: Vec<f32>,
-    pub timeouts: Vec<f32>,
-}
-
-impl EpisodeBuffer {
-    pub fn len(&self) -> usize {
-        self.rewards.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.rewards.is_empty()
     }
 }
 
@@ -150,9 +129,10 @@ impl OfflineData {
         self.rewards.len()
     }
 
-    /// Appends an episode, its observations normalized with the dataset's statistics (which
-    /// stay those of the offline data: the actor was trained on them); returns its range.
-    pub fn push_episode(&mut self, e: &EpisodeBuffer) -> std::ops::Range<usize> {
+    /// Appends one episode (a [`Flat`] holding it alone, in the env's raw observations), its
+    /// observations normalized with the dataset's statistics, which stay those of the offline
+    /// data: the actor was trained on them. Returns its transition range.
+    pub fn push_episode(&mut self, e: &Flat) -> std::ops::Range<usize> {
         let start = self.len();
         for row in e.observations.chunks(self.observation_dim) {
             self.normalizer.apply(row, &mut self.observations);
@@ -163,8 +143,8 @@ impl OfflineData {
         self.actions.extend_from_slice(&e.actions);
         self.rewards.extend_from_slice(&e.rewards);
         self.costs.extend_from_slice(&e.costs);
-        self.terminals.extend_from_slice(&e.terminals);
-        self.timeouts.extend_from_slice(&e.timeouts);
+        self.terminals.extend(e.terminals.iter().map(|&t| t as f32));
+        self.timeouts.extend(e.timeouts.iter().map(|&t| t as f32));
         self.initial.extend((0..e.len()).map(|t| if t == 0 { 1.0 } else { 0.0 }));
         self.episode_starts.push(start);
         start..self.len()
@@ -329,6 +309,23 @@ pub fn descend<M: Module>(
         clip_global_norm(&mut grads, &module, c);
     }
     opt.step(lr, module, grads)
+}
+
+/// One Adam step of the BCQ family's conditional VAE on the batch's (s, a), its latent noise
+/// drawn from `rng`; returns the loss.
+pub fn vae_step(
+    vae: &mut crate::nn::Vae,
+    opt: &mut ModuleOptimizer,
+    lr: f64,
+    beta: f32,
+    rng: &mut ChaCha8Rng,
+    b: &Batch,
+) -> f64 {
+    let noise = normal(rng, b.size, vae.latent_dim, &crate::nn::train_device());
+    let loss = vae.loss(b.obs.clone(), b.actions.clone(), noise, beta);
+    let value = scalar(loss.clone());
+    *vae = descend(opt, lr, vae.clone(), loss, None);
+    value
 }
 
 /// The scalar value of a one-element tensor.

@@ -25,6 +25,7 @@ use crate::envs::Registry;
 use crate::envs::locomotion::EnvOptions;
 use crate::error::{Error, Result};
 use crate::evaluation::{EvalSummary, ReferenceScores, summarize};
+use crate::nn::Actor;
 use crate::nn::checkpoint::{self, PolicyHeader};
 use crate::policies::PolicySpec;
 use crate::policies::checkpoint::CheckpointPolicy;
@@ -335,13 +336,13 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-    if a.online_steps > 0 && a.algo != OfflineAlgo::Cpql {
+    let (mut algo, mut data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
+    if a.online_steps > 0 && !algo.fine_tunes_online() {
         return Err(Error::Invalid(format!(
             "--online-steps: {} has no online phase; only cpql fine-tunes online",
             a.algo.name()
         )));
     }
-    let (mut algo, mut data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
     if let Some(said) = runs::begin(&a.run.out, &id, a.run.force)? {
         eprintln!("{said}");
     }
@@ -376,25 +377,24 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     let mut csv = String::new();
     let mut best: Option<f64> = None;
     let mut last = None;
+    // The run's evaluation (mean return and cost over `eval_episodes` on seeds 1,000,000 + k).
+    let evaluate = |env: &mut dyn crate::envs::Env, steps: u64, actor: Actor| -> Result<(f64, f64)> {
+        let mut policy = CheckpointPolicy::from_parts(header(steps, 0.0, 0.0), actor);
+        let mut timing = Timing::default();
+        let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
+            .map(|k| run_episode(env, &mut policy, k, a.run.seed.wrapping_add(1_000_000 + k as u64), &mut timing))
+            .collect::<Result<_>>()?;
+        Ok((mean_std(eps.iter().map(|e| e.ret)).0, mean_std(eps.iter().map(|e| e.cost)).0))
+    };
+    let save_checkpoint = |name: String, h: &PolicyHeader, actor: &Actor| {
+        checkpoint::save_actor(&a.run.out.join("checkpoints").join(name), h, actor)
+    };
     for step in 1..=a.run.steps {
         let metrics = algo.update(&data);
-        if let Some((name, _)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "{}: `{name}` became non-finite at update {step}; lower the learning rates or check the dataset",
-                a.algo.name()
-            )));
-        }
+        check_finite(a, &metrics, &format!("update {step}"))?;
         if step % a.eval_every.max(1) == 0 || step == a.run.steps {
-            let mut policy = CheckpointPolicy::from_parts(header(step, 0.0, 0.0), algo.actor());
-            let mut timing = Timing::default();
-            let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
-                .map(|k| {
-                    let seed = a.run.seed.wrapping_add(1_000_000 + k as u64);
-                    run_episode(env.as_mut(), &mut policy, k, seed, &mut timing)
-                })
-                .collect::<Result<_>>()?;
-            let (er, _) = mean_std(eps.iter().map(|e| e.ret));
-            let (ec, _) = mean_std(eps.iter().map(|e| e.cost));
+            let actor = algo.actor();
+            let (er, ec) = evaluate(env.as_mut(), step, actor.clone())?;
             if csv.is_empty() {
                 let names: Vec<&str> = metrics.iter().map(|m| m.0).collect();
                 csv = format!("step,eval_return,eval_cost,normalized_return,{}\n", names.join(","));
@@ -406,12 +406,11 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
             let h = header(step, er, ec);
             // Best: the highest return within the cost limit if there is one, else the highest return.
             let score = if cost_limit.is_some_and(|l| ec > l) { er - 1e9 } else { er };
-            let actor = algo.actor();
             if best.is_none_or(|b| score > b) {
                 best = Some(score);
                 checkpoint::save_actor(&a.run.out.join("best"), &h, &actor)?;
             }
-            checkpoint::save_actor(&a.run.out.join("checkpoints").join(format!("step_{step:09}")), &h, &actor)?;
+            save_checkpoint(format!("step_{step:09}"), &h, &actor)?;
             crate::datasets::write_atomic(&a.run.out.join("curve.csv"), csv.as_bytes())?;
             last = Some((h, actor, er, ec));
         }
@@ -419,17 +418,6 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     }
     bar.finish_and_clear();
     if a.online_steps > 0 {
-        let evaluate = |env: &mut dyn crate::envs::Env, steps: u64, actor: crate::nn::Actor| -> Result<_> {
-            let mut policy = CheckpointPolicy::from_parts(header(steps, 0.0, 0.0), actor);
-            let mut timing = Timing::default();
-            let eps: Vec<EpisodeStats> = (0..a.eval_episodes)
-                .map(|k| run_episode(env, &mut policy, k, a.run.seed.wrapping_add(1_000_000 + k as u64), &mut timing))
-                .collect::<Result<_>>()?;
-            Ok((mean_std(eps.iter().map(|e| e.ret)).0, mean_std(eps.iter().map(|e| e.cost)).0))
-        };
-        let save = |name: String, steps: u64, er: f64, ec: f64, actor: &crate::nn::Actor| {
-            checkpoint::save_actor(&a.run.out.join("checkpoints").join(name), &header(steps, er, ec), actor)
-        };
         let mut online_env = registry.make_with(&env_id, options)?;
         last = Some(fine_tune_online(
             online_env.as_mut(),
@@ -440,7 +428,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
             &refs,
             &env_id,
             evaluate,
-            save,
+            save_checkpoint,
             header,
         )?);
     }
@@ -466,23 +454,21 @@ fn fine_tune_online(
     a: &TrainArgs,
     refs: &ReferenceScores,
     env_id: &str,
-    evaluate: impl Fn(&mut dyn crate::envs::Env, u64, crate::nn::Actor) -> Result<(f64, f64)>,
-    save: impl Fn(String, u64, f64, f64, &crate::nn::Actor) -> Result<()>,
+    evaluate: impl Fn(&mut dyn crate::envs::Env, u64, Actor) -> Result<(f64, f64)>,
+    save_checkpoint: impl Fn(String, &PolicyHeader, &Actor) -> Result<()>,
     header: impl Fn(u64, f64, f64) -> PolicyHeader,
-) -> Result<(PolicyHeader, crate::nn::Actor, f64, f64)> {
-    use crate::algorithms::offline::EpisodeBuffer;
+) -> Result<(PolicyHeader, Actor, f64, f64)> {
     use crate::nn::{base_device, tensor2, values};
     use rand::SeedableRng;
-    if !algo.begin_online() {
-        return Err(Error::Invalid(format!("--online-steps: {} has no online phase", a.algo.name())));
-    }
+    algo.begin_online();
     let (od, ad) = (data.observation_dim, data.action_dim);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.run.seed);
     rng.set_stream(7);
     let first_seed = 7_000_000 + 10_000 * a.run.seed;
     let mut episodes = 0u64;
     let mut obs = env.reset(Some(first_seed));
-    let mut episode = EpisodeBuffer::default();
+    let blank = Flat { observation_dim: od, action_dim: ad, episode_starts: vec![0], ..Flat::default() };
+    let mut episode = blank.clone();
     let mut returns: Vec<f64> = Vec::new();
     let mut csv =
         String::from("env_steps,updates,eval_return,eval_cost,normalized_return,online_episodes,mean_online_return\n");
@@ -501,23 +487,17 @@ fn fine_tune_online(
         episode.actions.extend_from_slice(&action);
         episode.rewards.push(step.reward as f32);
         episode.costs.push(step.cost as f32);
-        episode.terminals.push(if step.terminated { 1.0 } else { 0.0 });
-        episode.timeouts.push(if step.truncated && !step.terminated { 1.0 } else { 0.0 });
+        episode.terminals.push(step.terminated as u8);
+        episode.timeouts.push((step.truncated && !step.terminated) as u8);
         obs = step.observation;
         if step.terminated || step.truncated {
             returns.push(env.episode_return());
-            let range = data.push_episode(&std::mem::take(&mut episode));
+            let range = data.push_episode(&std::mem::replace(&mut episode, blank.clone()));
             algo.add_episode(data, range);
             episodes += 1;
             obs = env.reset(Some(first_seed + episodes));
         }
-        let metrics = algo.update(data);
-        if let Some((name, _)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "{}: `{name}` became non-finite at online step {t}; lower the learning rates",
-                a.algo.name()
-            )));
-        }
+        check_finite(a, &algo.update(data), &format!("online step {t}"))?;
         if t % a.eval_every.max(1) == 0 || t == a.online_steps {
             let updates = a.run.steps + t;
             let actor = algo.actor();
@@ -527,11 +507,23 @@ fn fine_tune_online(
             let mean_online = if returns.is_empty() { String::new() } else { format!("{:.3}", mean_std(recent).0) };
             csv.push_str(&format!("{t},{updates},{er},{ec},{nr},{episodes},{mean_online}\n"));
             crate::datasets::write_atomic(&a.run.out.join("online_curve.csv"), csv.as_bytes())?;
-            save(format!("online_{t:09}"), updates, er, ec, &actor)?;
-            last = Some((header(updates, er, ec), actor, er, ec));
+            let h = header(updates, er, ec);
+            save_checkpoint(format!("online_{t:09}"), &h, &actor)?;
+            last = Some((h, actor, er, ec));
         }
     }
     last.ok_or_else(|| Error::Invalid("online fine-tuning ran no step".into()))
+}
+
+/// Stops a run whose update produced a non-finite metric, naming it and where (`at`).
+fn check_finite(a: &TrainArgs, metrics: &[(&'static str, f64)], at: &str) -> Result<()> {
+    match metrics.iter().find(|(_, v)| !v.is_finite()) {
+        Some((name, _)) => Err(Error::Invalid(format!(
+            "{}: `{name}` became non-finite at {at}; lower the learning rates or check the dataset",
+            a.algo.name()
+        ))),
+        None => Ok(()),
+    }
 }
 
 pub fn run_train(registry: &Registry, a: TrainArgs) -> Result<()> {
