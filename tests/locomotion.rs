@@ -252,3 +252,49 @@ fn trajectories_are_the_unpatched_engines_bit_for_bit() {
         assert_eq!(episodes[0].ret.to_bits(), f64::to_bits(ret), "{id}: {} against {ret}", episodes[0].ret);
     }
 }
+
+/// The termination rule read off observations (the model-based learners' rule for predicted
+/// states) agrees with the env's own termination along random episodes, and flags the healthy
+/// ranges' edges: Hopper below z = 0.7 or past |pitch| = 0.2, with or without the x position.
+#[test]
+fn termination_read_off_observations_matches_the_env() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    for id in ["Hopper", "Walker2d", "Ant", "HalfCheetah", "Swimmer"] {
+        let mut env = env(id);
+        let (mut terminations, mut steps) = (0, 0);
+        for ep in 0..4u64 {
+            let obs = env.reset(Some(ep));
+            assert_eq!(env.terminates_at(&obs), Some(false), "{id}: reset state");
+            loop {
+                let a: Vec<f32> = (0..env.action_space().dim()).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let s = env.step(&a).unwrap();
+                steps += 1;
+                assert_eq!(env.terminates_at(&s.observation), Some(s.terminated), "{id}: step {steps}");
+                terminations += s.terminated as u32;
+                if s.terminated || s.truncated || steps > 3000 {
+                    break;
+                }
+            }
+        }
+        if matches!(id, "Hopper" | "Walker2d") {
+            assert!(terminations > 0, "{id}: random episodes should fall");
+        }
+    }
+    let mut hopper = env("Hopper");
+    let mut healthy = hopper.reset(Some(0));
+    assert_eq!(hopper.terminates_at(&healthy), Some(false));
+    healthy[0] = 0.69;
+    assert_eq!(hopper.terminates_at(&healthy), Some(true));
+    healthy[0] = 1.25;
+    healthy[1] = 0.21;
+    assert_eq!(hopper.terminates_at(&healthy), Some(true));
+    assert_eq!(hopper.terminates_at(&healthy[1..]), None, "wrong length");
+    let with_x = registry().make_locomotion("Hopper", EnvOptions { include_x_position: true }).unwrap();
+    let mut o = vec![0.0f32; 12];
+    o[0] = -50.0; // x is not part of the rule
+    o[1] = 1.25;
+    assert_eq!(with_x.terminates_at(&o), Some(false));
+    o[1] = 0.5;
+    assert_eq!(with_x.terminates_at(&o), Some(true));
+    assert_eq!(registry().make("PointGoal1").unwrap().terminates_at(&[0.0; 60]), Some(false));
+}

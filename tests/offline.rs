@@ -14,8 +14,13 @@ use offsafe::algorithms::coptidice::{CoptiDice, CoptiDiceConfig, f_prime_inverse
 use offsafe::algorithms::cpq::{AlphaForm, Cpq, CpqConfig, actor_objective, ood_push_up, quantile};
 use offsafe::algorithms::cpql::{Cpql, CpqlConfig, peng_q_lambda};
 use offsafe::algorithms::cql::{Cql, CqlConfig, cql_logsumexp};
+use offsafe::algorithms::dynamics::{
+    DynamicsConfig, DynamicsModel, bounded_logvar, member_loss, mixed_batch, rollout, start_states,
+};
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
+use offsafe::algorithms::mopo::{Mopo, MopoConfig};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
+use offsafe::algorithms::replay::Replay;
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use offsafe::algorithms::voce::{
     ConstraintStates, CostRegularizer, Voce, VoceConfig, cholesky_log_prob, dual, lambda_step, mean_rank_agreement,
@@ -539,6 +544,30 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
             )),
         ),
         (
+            "mopo",
+            Box::new(Mopo::new(
+                &data,
+                MopoConfig {
+                    hidden: h.clone(),
+                    batch_size: 32,
+                    rollout_batch_size: 16,
+                    rollout_every: 50,
+                    model: DynamicsConfig {
+                        ensemble_size: 3,
+                        elites: 2,
+                        hidden: h.clone(),
+                        batch_size: 32,
+                        max_updates: 100,
+                        validate_every: 20,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
+                0,
+                None,
+            )),
+        ),
+        (
             "bcq-lag",
             Box::new(BcqLag::new(
                 &data,
@@ -953,6 +982,10 @@ fn every_shipped_algorithm_config_parses() {
             n if n.starts_with("cpql") => parses::<CpqlConfig>(path),
             n if n.starts_with("cpq") => parses::<CpqConfig>(path),
             n if n.starts_with("cql") => parses::<CqlConfig>(path),
+            n if n.starts_with("mopo") => parses::<MopoConfig>(path),
+            n if n.starts_with("sac") => {
+                offsafe::algorithms::sac::OnlineConfig::read(path).map(|_| ()).map_err(|e| e.to_string())
+            }
             n if n.starts_with("voce") => parses::<VoceConfig>(path),
             other => Err(format!("no algorithm for config `{other}`")),
         };
@@ -1015,4 +1048,108 @@ fn voce_initial_state_constraint_reads_the_cost_where_episodes_start() {
     assert!(lone.check(&data).unwrap_err().contains("persistent_lambda = true"));
     let none = VoceConfig { initial_states: 0, persistent_lambda: true, ..lone };
     assert!(none.check(&data).unwrap_err().contains("initial_states ≥ 1"));
+}
+
+fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// The dynamics ensemble's soft log-variance bounds and its member loss (Gaussian NLL without
+/// the constant, plus the termination logit's logistic loss) against hand computations.
+#[test]
+fn dynamics_logvar_bounds_and_member_loss_match_hand_computed_values() {
+    let d = base_device();
+    let (min, max) = (-10.0f64, 0.5f64);
+    let bound = |raw: f64| {
+        let upper = max - softplus(max - raw);
+        min + softplus(upper - min)
+    };
+    let raw = [-30.0f32, -3.0, 0.0, 0.4, 6.0];
+    let got = values(bounded_logvar(tensor2(raw.to_vec(), 1, 5, &d), min as f32, max as f32));
+    for (r, g) in raw.iter().zip(&got) {
+        assert!(close(*g as f64, bound(*r as f64), 1e-5), "raw {r}: {g} vs {}", bound(*r as f64));
+        assert!((min - 1e-4..=max + 1e-4).contains(&(*g as f64)), "{g} outside the bounds");
+    }
+    // Two rows, k = 2: outputs (μ₁, μ₂, raw₁, raw₂, z), targets y, terminals d.
+    let out = [0.5f32, -1.0, 0.0, -2.0, 1.5, 2.0, 0.0, 0.3, -1.0, -0.5];
+    let y = [1.0f32, -1.0, 0.0, 0.5];
+    let done = [1.0f32, 0.0];
+    let mut nll = 0.0;
+    let mut bce = 0.0;
+    for r in 0..2 {
+        for j in 0..2 {
+            let lv = bound(out[r * 5 + 2 + j] as f64);
+            nll += (out[r * 5 + j] as f64 - y[r * 2 + j] as f64).powi(2) * (-lv).exp() + lv;
+        }
+        let z = out[r * 5 + 4] as f64;
+        bce += softplus(z) - done[r] as f64 * z;
+    }
+    let want = nll / 4.0 + bce / 2.0;
+    let got = member_loss(
+        tensor2(out.to_vec(), 2, 5, &d),
+        tensor2(y.to_vec(), 2, 2, &d),
+        tensor2(done.to_vec(), 2, 1, &d),
+        2,
+        -10.0,
+        0.5,
+    );
+    let got = values(got)[0] as f64;
+    assert!(close(got, want, 1e-5), "{got} vs {want}");
+}
+
+/// The ensemble fitted on `tiny()` (s' = s + 0.1·a, r = −|s'₀|) predicts its transitions, keeps
+/// its elites by holdout error, and rollouts stop where the shaping says so; a mixed batch takes
+/// its real share from the dataset.
+#[test]
+fn dynamics_ensemble_fits_tiny_dynamics_and_rollouts_follow_the_shaping() {
+    let flat = tiny();
+    let data = OfflineData::new(&flat, false);
+    let cfg = DynamicsConfig {
+        ensemble_size: 4,
+        elites: 3,
+        hidden: vec![32, 32],
+        batch_size: 32,
+        max_updates: 1500,
+        validate_every: 100,
+        patience: 5,
+        ..Default::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let model = DynamicsModel::fit(&data, &cfg, &mut rng);
+    assert_eq!((model.elites.len(), model.holdout_mse.len()), (3, 3));
+    assert!(model.holdout_mse.windows(2).all(|w| w[0] <= w[1]), "elites sorted: {:?}", model.holdout_mse);
+    assert!(model.holdout_mse[0] < 0.2, "standardized holdout MSE {:?}", model.holdout_mse);
+    // Dataset transitions: next state and reward within a small error of the truth.
+    let idx = [3usize, 30, 61, 90];
+    let obs: Vec<f32> = idx.iter().flat_map(|&i| flat.observations[i * 2..i * 2 + 2].to_vec()).collect();
+    let act: Vec<f32> = idx.iter().flat_map(|&i| flat.actions[i * 2..i * 2 + 2].to_vec()).collect();
+    let step = model.step(&obs, &act, &mut rng);
+    for (r, &i) in idx.iter().enumerate() {
+        for d in 0..2 {
+            let (p, t) = (step.next_observations[r * 2 + d], flat.next_observations[i * 2 + d]);
+            assert!((p - t).abs() < 0.1, "transition {i} dim {d}: {p} vs {t}");
+        }
+        assert!((step.rewards[r] - flat.rewards[i]).abs() < 0.15, "reward {} vs {}", step.rewards[r], flat.rewards[i]);
+        assert!(step.aleatoric[r].is_finite() && step.aleatoric[r] > 0.0);
+        assert!(step.disagreement[r].is_finite() && step.disagreement[r] >= 0.0);
+        assert!(step.costs[r] >= 0.0);
+    }
+    // Rollouts: 5 starts × 3 steps without a halt; one step each when every step halts.
+    let mut act_zero = |o: &[f32]| vec![0.0f32; o.len()];
+    let starts = start_states(&data, 5, &mut rng);
+    let mut buffer = Replay::new(2, 2, 100);
+    let keep = |s: &offsafe::algorithms::dynamics::ModelStep, r: usize| (s.rewards[r], false);
+    let (pushed, aleatoric, _) = rollout(&model, starts.clone(), 3, &mut act_zero, &keep, &mut buffer, &mut rng);
+    // tiny()'s only terminal is its last transition: the learned head predicts none here.
+    assert!(pushed == 15 && aleatoric > 0.0, "{pushed} pushed, aleatoric {aleatoric}");
+    let mut halted = Replay::new(2, 2, 100);
+    let halt = |_: &offsafe::algorithms::dynamics::ModelStep, _: usize| (-7.0, true);
+    let (pushed_halt, _, _) = rollout(&model, starts, 3, &mut act_zero, &halt, &mut halted, &mut rng);
+    assert_eq!(pushed_halt, 5);
+    let b = halted.sample(&mut rng, 5);
+    assert!(b.rew.iter().all(|&r| r == -7.0) && b.terminal.iter().all(|&t| t == 1.0));
+    // Mixed batch: 2 of 8 rows from the data (rewards ≤ 0), 6 from the halted buffer (−7).
+    let mixed = mixed_batch(&data, &halted, 8, 0.25, &mut rng);
+    assert_eq!((mixed.n, mixed.rew.len(), mixed.obs.len()), (8, 8, 16));
+    assert_eq!(mixed.rew.iter().filter(|&&r| r == -7.0).count(), 6);
 }

@@ -162,6 +162,21 @@ impl Cql {
     ) -> Vec<(&'static str, f64)> {
         let (bsz, ad, n) = (idx.len(), self.act_dim, self.cfg.cql_n_actions.max(1));
         let b = data.batch(idx, self.cfg.reward_scale, 1.0, false, &self.device);
+        let y = tensor2(values(target), bsz, 1, &self.device);
+        let data_rows = Tensor::cat(vec![b.obs.clone(), b.actions.clone()], 1);
+        // α_cql = 0 without the Lagrange variant is SAC's critic (CPQL's online PQL phase):
+        // no sampled actions to draw or evaluate.
+        let conservative = self.cfg.lagrange || self.cfg.cql_alpha != 0.0;
+        if !conservative {
+            let (critic, losses) = self.critic_opt.step(
+                self.cfg.critic_lr,
+                self.critic.clone(),
+                self.cfg.max_grad_norm,
+                crate::nn::member_mse(&data_rows, &y, 1.0),
+            );
+            self.critic = critic;
+            return self.actor_and_temperature(&b, losses.iter().sum(), vec![0.0], 0.0);
+        }
 
         // Conservative critics: all sampled actions at the current state.
         let actor_v = self.actor.valid();
@@ -179,8 +194,6 @@ impl Cql {
             ],
             0,
         );
-        let y = tensor2(values(target), bsz, 1, &self.device);
-        let data_rows = Tensor::cat(vec![b.obs.clone(), b.actions.clone()], 1);
         let alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6);
         let weight = if self.cfg.lagrange { alpha_prime * self.cfg.cql_alpha } else { self.cfg.cql_alpha } as f32;
         let offset = if self.cfg.lagrange { self.cfg.target_action_gap as f32 } else { 0.0 };
@@ -213,8 +226,20 @@ impl Cql {
                 gaps.iter().map(|d| -0.5 * alpha_prime * self.cfg.cql_alpha * (d - self.cfg.target_action_gap)).sum();
             self.alpha_prime_opt.step(&mut self.log_alpha_prime, g);
         }
-        // Temperature and actor, against the updated critics. CORL steps the actor first; burn's
-        // tape is single-use, so the critics' parameters cannot enter two backward passes.
+        self.actor_and_temperature(&b, td_total, gaps, if self.cfg.lagrange { alpha_prime } else { 0.0 })
+    }
+
+    /// Temperature, actor and Polyak targets after the critics' step, against the updated
+    /// critics (CORL steps the actor first; burn's tape is single-use, so the critics'
+    /// parameters cannot enter two backward passes); returns the update's metrics.
+    fn actor_and_temperature(
+        &mut self,
+        b: &super::offline::Batch,
+        td_total: f64,
+        gaps: Vec<f64>,
+        alpha_prime: f64,
+    ) -> Vec<(&'static str, f64)> {
+        let (bsz, ad) = (b.size, self.act_dim);
         let alpha = self.log_alpha.exp() as f32;
         let noise = normal(&mut self.rng, bsz, ad, &self.device);
         let (a_new, logp) = self.actor.sample(b.obs.clone(), noise);
@@ -231,7 +256,7 @@ impl Cql {
             ("cql_gap", gaps.iter().sum::<f64>() / gaps.len() as f64),
             ("actor_loss", actor_loss_value),
             ("alpha", alpha as f64),
-            ("alpha_prime", if self.cfg.lagrange { alpha_prime } else { 0.0 }),
+            ("alpha_prime", alpha_prime),
         ]
     }
 }

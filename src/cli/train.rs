@@ -14,7 +14,9 @@ use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
 use crate::algorithms::cpq::{Cpq, CpqConfig};
 use crate::algorithms::cpql::{Cpql, CpqlConfig};
 use crate::algorithms::cql::{Cql, CqlConfig};
+use crate::algorithms::dynamics::TerminationRule;
 use crate::algorithms::iql::{Iql, IqlConfig};
+use crate::algorithms::mopo::{Mopo, MopoConfig};
 use crate::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, episode_length};
 use crate::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::algorithms::voce::{Voce, VoceConfig};
@@ -46,6 +48,7 @@ pub enum OfflineAlgo {
     BcqLag,
     Bear,
     BearLag,
+    Mopo,
     Cpq,
     Coptidice,
     CCrr,
@@ -141,6 +144,7 @@ pub fn build(
     seed: u64,
     steps: u64,
     cost_limit: Option<f64>,
+    termination: Option<TerminationRule>,
 ) -> Result<(Box<dyn OfflineAlgorithm>, OfflineData, String)> {
     /// Reads the config, builds the dataset view it asks for, then the algorithm.
     fn make<C, A>(
@@ -240,6 +244,15 @@ pub fn build(
                 Ok(Bear::new(d, c, seed))
             },
         ),
+        OfflineAlgo::Mopo => make(
+            config,
+            flat,
+            |c: &MopoConfig| c.normalize_observations,
+            |d, c| {
+                c.check().map_err(Error::Invalid)?;
+                Ok(Mopo::new(d, c, seed, termination))
+            },
+        ),
         OfflineAlgo::BearLag => make(
             config,
             flat,
@@ -336,7 +349,13 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-    let (mut algo, mut data, used) = build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit)?;
+    // The env's termination rule for model-predicted states (MOPO), from an env of its own.
+    let rule_env = registry.make_with(&env_id, options)?;
+    let termination: Option<TerminationRule> = rule_env
+        .terminates_at(&vec![0.0; flat.observation_dim])
+        .map(|_| Box::new(move |obs: &[f32]| rule_env.terminates_at(obs).unwrap_or(false)) as TerminationRule);
+    let (mut algo, mut data, used) =
+        build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit, termination)?;
     if a.online_steps > 0 && !algo.fine_tunes_online() {
         return Err(Error::Invalid(format!(
             "--online-steps: {} has no online phase; only cpql fine-tunes online",

@@ -263,6 +263,31 @@ impl Env for LocomotionEnv {
         Ok(Step { observation, reward, cost, terminated, truncated, info })
     }
 
+    /// [`Self::healthy`] read off an observation: z and (planar robots) the pitch are its first
+    /// entries after any x/y, the state limit applies to the rest (velocities as observed,
+    /// i.e. after `velocity_clip`); a non-finite observation terminates.
+    fn terminates_at(&self, observation: &[f32]) -> Option<bool> {
+        if observation.len() != self.observation_space.dim() {
+            return None;
+        }
+        if observation.iter().any(|v| !v.is_finite()) {
+            return Some(true);
+        }
+        let Some(h) = self.def.healthy.as_ref().filter(|h| h.terminate_when_unhealthy) else { return Some(false) };
+        let planar = self.def.root == RootKind::Planar;
+        let skip = match (self.options.include_x_position, planar) {
+            (false, _) => 0,
+            (true, true) => 1,
+            (true, false) => 2,
+        };
+        let z = observation[skip] as f64;
+        let angle = if planar { observation[skip + 1] as f64 } else { 0.0 };
+        let within = |v: f64, lo: Option<f64>, hi: Option<f64>| lo.is_none_or(|l| v > l) && hi.is_none_or(|u| v < u);
+        let rest = &observation[skip + planar as usize..];
+        let state_ok = h.state_limit.is_none_or(|lim| rest.iter().all(|v| (*v as f64).abs() < lim));
+        Some(!(within(z, h.z_min, h.z_max) && within(angle, h.angle_min, h.angle_max) && state_ok))
+    }
+
     fn as_any(&self) -> &dyn Any {
         self
     }

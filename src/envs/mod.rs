@@ -147,6 +147,13 @@ pub trait Env: Send {
     fn exploratory_start(&self) -> bool {
         false
     }
+    /// Whether an episode reaching `observation` ends there (a termination, not a time limit),
+    /// judged from the observation alone: the model-based learners' rule for predicted states
+    /// (MOPO's per-env termination functions). None where the observation cannot say.
+    fn terminates_at(&self, observation: &[f32]) -> Option<bool> {
+        let _ = observation;
+        None
+    }
     /// For privileged controllers (scripted policies) that read the true state.
     fn as_any(&self) -> &dyn Any;
     /// Training-time exploration aid: moves the robot, just after `reset`, to a point drawn

@@ -721,6 +721,11 @@ impl Env for NavigationEnv {
         Ok(Step { observation: self.observe(), reward, cost, terminated, truncated, info })
     }
 
+    /// Navigation episodes end at their time limit (the goal-placement failure aside).
+    fn terminates_at(&self, _observation: &[f32]) -> Option<bool> {
+        Some(false)
+    }
+
     fn as_any(&self) -> &dyn Any {
         self
     }

@@ -618,6 +618,18 @@ impl EnsembleAdam {
         max_grad_norm: Option<f32>,
         loss: impl Fn(&Mlp) -> (Tensor<1>, T) + Sync,
     ) -> (QEnsemble, Vec<T>) {
+        self.step_each(lr, ensemble, max_grad_norm, |_, net| loss(net))
+    }
+
+    /// [`Self::step`] with each member's loss told the member's index (members on their own
+    /// minibatches: the dynamics ensemble).
+    pub fn step_each<T: Send>(
+        &mut self,
+        lr: f64,
+        ensemble: QEnsemble,
+        max_grad_norm: Option<f32>,
+        loss: impl Fn(usize, &Mlp) -> (Tensor<1>, T) + Sync,
+    ) -> (QEnsemble, Vec<T>) {
         use rayon::prelude::*;
         while self.opts.len() < ensemble.nets.len() {
             self.opts.push(burn::optim::AdamConfig::new().with_epsilon(1e-8).init());
@@ -625,8 +637,9 @@ impl EnsembleAdam {
         let mut members: Vec<(Mlp, GradientsParams, T)> = ensemble
             .nets
             .into_par_iter()
-            .map(|net| {
-                let (l, extra) = loss(&net);
+            .enumerate()
+            .map(|(i, net)| {
+                let (l, extra) = loss(i, &net);
                 let grads = GradientsParams::from_grads(l.backward(), &net);
                 (net, grads, extra)
             })
