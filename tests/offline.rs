@@ -19,6 +19,7 @@ use offsafe::algorithms::dynamics::{
 };
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::mopo::{Mopo, MopoConfig};
+use offsafe::algorithms::morel::{Morel, MorelConfig, quantile as morel_quantile};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::replay::Replay;
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
@@ -568,6 +569,30 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
             )),
         ),
         (
+            "morel",
+            Box::new(Morel::new(
+                &data,
+                MorelConfig {
+                    hidden: h.clone(),
+                    batch_size: 32,
+                    rollout_batch_size: 16,
+                    rollout_every: 50,
+                    model: DynamicsConfig {
+                        ensemble_size: 3,
+                        elites: 2,
+                        hidden: h.clone(),
+                        batch_size: 32,
+                        max_updates: 100,
+                        validate_every: 20,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
+                0,
+                None,
+            )),
+        ),
+        (
             "bcq-lag",
             Box::new(BcqLag::new(
                 &data,
@@ -983,6 +1008,7 @@ fn every_shipped_algorithm_config_parses() {
             n if n.starts_with("cpq") => parses::<CpqConfig>(path),
             n if n.starts_with("cql") => parses::<CqlConfig>(path),
             n if n.starts_with("mopo") => parses::<MopoConfig>(path),
+            n if n.starts_with("morel") => parses::<MorelConfig>(path),
             n if n.starts_with("sac") => {
                 offsafe::algorithms::sac::OnlineConfig::read(path).map(|_| ()).map_err(|e| e.to_string())
             }
@@ -1139,17 +1165,69 @@ fn dynamics_ensemble_fits_tiny_dynamics_and_rollouts_follow_the_shaping() {
     let starts = start_states(&data, 5, &mut rng);
     let mut buffer = Replay::new(2, 2, 100);
     let keep = |s: &offsafe::algorithms::dynamics::ModelStep, r: usize| (s.rewards[r], false);
-    let (pushed, aleatoric, _) = rollout(&model, starts.clone(), 3, &mut act_zero, &keep, &mut buffer, &mut rng);
+    let kept = rollout(&model, starts.clone(), 3, &mut act_zero, &keep, &mut buffer, &mut rng);
+    let (pushed, aleatoric) = (kept.transitions, kept.aleatoric);
+    assert_eq!(kept.halted, 0);
     // tiny()'s only terminal is its last transition: the learned head predicts none here.
     assert!(pushed == 15 && aleatoric > 0.0, "{pushed} pushed, aleatoric {aleatoric}");
     let mut halted = Replay::new(2, 2, 100);
     let halt = |_: &offsafe::algorithms::dynamics::ModelStep, _: usize| (-7.0, true);
-    let (pushed_halt, _, _) = rollout(&model, starts, 3, &mut act_zero, &halt, &mut halted, &mut rng);
-    assert_eq!(pushed_halt, 5);
+    let stopped = rollout(&model, starts, 3, &mut act_zero, &halt, &mut halted, &mut rng);
+    assert_eq!((stopped.transitions, stopped.halted), (5, 5));
     let b = halted.sample(&mut rng, 5);
     assert!(b.rew.iter().all(|&r| r == -7.0) && b.terminal.iter().all(|&t| t == 1.0));
     // Mixed batch: 2 of 8 rows from the data (rewards ≤ 0), 6 from the halted buffer (−7).
     let mixed = mixed_batch(&data, &halted, 8, 0.25, &mut rng);
     assert_eq!((mixed.n, mixed.rew.len(), mixed.obs.len()), (8, 8, 16));
     assert_eq!(mixed.rew.iter().filter(|&&r| r == -7.0).count(), 6);
+}
+
+/// MOReL's threshold is a quantile of the dataset's own disagreement (linear interpolation),
+/// and its pessimistic MDP halts where the ensemble disagrees beyond it: with a scale that puts
+/// τ at 0 every step halts with reward −κ; with a huge one none does.
+#[test]
+fn morel_threshold_quantile_and_halting_follow_the_rule() {
+    assert_eq!(morel_quantile(vec![3.0, 1.0, 2.0, 4.0], 0.5), 2.5);
+    assert_eq!(morel_quantile(vec![3.0, 1.0, 2.0, 4.0], 1.0), 4.0);
+    assert!((morel_quantile((0..101).map(f64::from).collect(), 0.99) - 99.0).abs() < 1e-12);
+    assert_eq!(morel_quantile(vec![], 0.9), 0.0);
+    let data = OfflineData::new(&tiny(), true);
+    let small = |threshold_scale: f64| MorelConfig {
+        hidden: vec![16, 16],
+        batch_size: 32,
+        rollout_batch_size: 20,
+        rollout_every: 10,
+        rollout_length: 3,
+        threshold_scale,
+        halt_penalty: 9.0,
+        model: DynamicsConfig {
+            ensemble_size: 3,
+            elites: 3,
+            hidden: vec![16, 16],
+            batch_size: 32,
+            max_updates: 60,
+            validate_every: 20,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let halting = |m: &mut Morel| {
+        let metrics = m.update(&data);
+        metrics.iter().find(|(k, _)| *k == "halted_share").unwrap().1
+    };
+    let mut strict = Morel::new(&data, small(1e-9), 0, None);
+    assert!(strict.threshold >= 0.0 && strict.threshold < 1e-6, "τ = {}", strict.threshold);
+    // Every first step halts (its disagreement is positive): the rollout is one step per start.
+    assert_eq!(halting(&mut strict), 1.0);
+    assert_eq!(strict.learner.last_rollout.transitions, 20);
+    let mut loose = Morel::new(&data, small(1e9), 0, None);
+    assert_eq!(halting(&mut loose), 0.0);
+    assert_eq!(loose.learner.last_rollout.transitions, 60);
+    let lenient = Morel::new(&data, small(1.0), 0, None);
+    assert!(lenient.threshold > 0.0 && lenient.threshold.is_finite());
+    assert!(
+        MorelConfig { model: DynamicsConfig { elites: 1, ..Default::default() }, ..Default::default() }
+            .check()
+            .is_err()
+    );
 }

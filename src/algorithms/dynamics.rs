@@ -23,13 +23,14 @@
 //! penalty), no weight decay. Costs are predicted like rewards and clipped at 0 (the safe
 //! variants' model).
 
-use rand::Rng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::offline::{OfflineData, host};
 use super::replay::{Batch, Replay};
+use super::sac::{Sac, SacConfig};
 use crate::envs::locomotion::standard_normal;
 use crate::nn::{EnsembleAdam, Mlp, QEnsemble, base_device, softplus, tensor2, train_device, values};
 use burn::module::Module;
@@ -346,10 +347,19 @@ impl DynamicsModel {
 /// ends there (MOPO's penalty, MOReL's halt).
 pub type Shape<'a> = &'a dyn Fn(&ModelStep, usize) -> (f32, bool);
 
+/// What a rollout pushed: transitions, the mean aleatoric uncertainty and disagreement over
+/// them, and how many `shape` ended (MOReL's halts).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RolloutStats {
+    pub transitions: usize,
+    pub aleatoric: f64,
+    pub disagreement: f64,
+    pub halted: usize,
+}
+
 /// Rolls `starts` (row-major normalized observations) `horizon` steps through `model`, acting
 /// with `act` (rows → actions), each row stopping where a step ends it (a predicted terminal,
-/// or `shape`'s); pushes every step into `buffer`. Returns the transitions pushed and the mean
-/// aleatoric uncertainty and disagreement over them.
+/// or `shape`'s); pushes every step into `buffer`.
 pub fn rollout(
     model: &DynamicsModel,
     mut starts: Vec<f32>,
@@ -358,9 +368,9 @@ pub fn rollout(
     shape: Shape,
     buffer: &mut Replay,
     rng: &mut ChaCha8Rng,
-) -> (usize, f64, f64) {
+) -> RolloutStats {
     let (od, ad) = (model.observation_dim, model.action_dim);
-    let (mut pushed, mut aleatoric, mut disagreement) = (0usize, 0.0f64, 0.0f64);
+    let (mut pushed, mut aleatoric, mut disagreement, mut halted) = (0usize, 0.0f64, 0.0f64, 0usize);
     for _ in 0..horizon {
         if starts.is_empty() {
             break;
@@ -370,6 +380,7 @@ pub fn rollout(
         let mut alive = Vec::with_capacity(starts.len());
         for r in 0..starts.len() / od {
             let (reward, halt) = shape(&step, r);
+            halted += halt as usize;
             let end = halt || step.terminals[r];
             let next = &step.next_observations[r * od..(r + 1) * od];
             buffer.push(
@@ -390,7 +401,100 @@ pub fn rollout(
         starts = alive;
     }
     let n = pushed.max(1) as f64;
-    (pushed, aleatoric / n, disagreement / n)
+    RolloutStats { transitions: pushed, aleatoric: aleatoric / n, disagreement: disagreement / n, halted }
+}
+
+/// How a model-based learner rolls its model out: `starts` dataset states every `every`
+/// updates, `length` steps each, the buffer keeping the last `retain` rollouts' transitions,
+/// and SAC's batches `real_ratio` from the dataset.
+#[derive(Clone, Copy, Debug)]
+pub struct RolloutPlan {
+    pub length: usize,
+    pub starts: usize,
+    pub every: u64,
+    pub retain: usize,
+    pub real_ratio: f64,
+}
+
+/// SAC on dataset transitions mixed with rollouts of a learned model (MBPO's loop, offline):
+/// MOPO and MOReL differ only in the `shape` they store predicted steps with.
+pub struct ModelBasedSac {
+    pub model: DynamicsModel,
+    pub sac: Sac,
+    pub plan: RolloutPlan,
+    buffer: Replay,
+    rng: ChaCha8Rng,
+    updates: u64,
+    pub last_rollout: RolloutStats,
+}
+
+impl ModelBasedSac {
+    /// Fits the model on `data` (generator: `seed`, stream 1), then sets up SAC (`seed`).
+    pub fn new(
+        data: &OfflineData,
+        model: &DynamicsConfig,
+        sac: SacConfig,
+        plan: RolloutPlan,
+        seed: u64,
+        termination: Option<TerminationRule>,
+    ) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(1);
+        let mut fitted = DynamicsModel::fit(data, model, &mut rng);
+        fitted.termination = termination;
+        let capacity = plan.starts * plan.length * plan.retain;
+        Self {
+            sac: Sac::new(data.observation_dim, data.action_dim, sac, seed),
+            buffer: Replay::new(data.observation_dim, data.action_dim, capacity),
+            model: fitted,
+            plan,
+            rng,
+            updates: 0,
+            last_rollout: RolloutStats::default(),
+        }
+    }
+
+    /// One SAC update on a mixed batch, after refilling the model buffer when it is due;
+    /// returns SAC's metrics and the model's.
+    pub fn update(&mut self, data: &OfflineData, shape: Shape) -> Vec<(&'static str, f64)> {
+        if self.updates.is_multiple_of(self.plan.every.max(1)) {
+            let starts = start_states(data, self.plan.starts, &mut self.rng);
+            let od = data.observation_dim;
+            let sac = &mut self.sac;
+            let mut act = |obs: &[f32]| sac.act(obs, obs.len() / od, false);
+            self.last_rollout =
+                rollout(&self.model, starts, self.plan.length, &mut act, shape, &mut self.buffer, &mut self.rng);
+        }
+        self.updates += 1;
+        let b = mixed_batch(data, &self.buffer, self.sac.cfg.batch_size, self.plan.real_ratio, &mut self.rng);
+        let s = self.sac.update(&b);
+        let holdout = self.model.holdout_mse.iter().sum::<f64>() / self.model.holdout_mse.len().max(1) as f64;
+        vec![
+            ("critic_loss", s.critic_loss),
+            ("actor_loss", s.actor_loss),
+            ("alpha", s.alpha),
+            ("model_holdout_mse", holdout),
+            ("model_updates", self.model.updates as f64),
+            ("model_transitions", self.buffer.len() as f64),
+        ]
+    }
+
+    /// The acting network (the tanh-Gaussian SAC actor).
+    pub fn actor(&self) -> crate::nn::Actor {
+        crate::nn::Actor::Gaussian(self.sac.actor.valid())
+    }
+}
+
+/// SAC's knobs as the model-based configs name them (the rest are SAC's online-only settings).
+#[allow(clippy::too_many_arguments)]
+pub fn sac_config(
+    hidden: &[usize],
+    (actor_lr, critic_lr, alpha_lr): (f64, f64, f64),
+    gamma: f64,
+    tau: f64,
+    batch_size: usize,
+) -> SacConfig {
+    SacConfig { hidden: hidden.to_vec(), actor_lr, critic_lr, alpha_lr, gamma, tau, batch_size, ..SacConfig::default() }
 }
 
 /// `count` observations of `data` drawn uniformly (rollout starts), row-major.

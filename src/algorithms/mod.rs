@@ -1,7 +1,7 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
 //! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ, BEAR. Offline safe RL: BC-Safe (in
-//! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE. Model-based: MOPO on the learned
-//! dynamics ensemble of `dynamics`. `offline` holds what the offline ones share.
+//! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE. Model-based: MOPO and MOReL on the
+//! learned dynamics ensemble of `dynamics`. `offline` holds what the offline ones share.
 
 pub mod awr;
 pub mod bail;
@@ -18,6 +18,7 @@ pub mod cql;
 pub mod dynamics;
 pub mod iql;
 pub mod mopo;
+pub mod morel;
 pub mod offline;
 pub mod replay;
 pub mod sac;
@@ -92,12 +93,14 @@ const AT_LEAST_ONE: &[&str] = &[
     "rollout_batch_size",
     "rollout_every",
     "retain_rollouts",
+    "threshold_samples",
 ];
 /// Learning rates of the policy being trained; every other learning rate may be 0, holding its
 /// network or multiplier fixed (e.g. a critic taken over from a checkpoint, kept as it is).
 const POLICY_LR: &[&str] = &["lr", "actor_lr"];
 const UNIT_OPEN_LOW: &[&str] = &["gamma", "cost_gamma", "tau", "keep_fraction"];
-const UNIT_CLOSED: &[&str] = &["peng_lambda", "ood_quantile", "td_lambda", "holdout_fraction", "real_ratio"];
+const UNIT_CLOSED: &[&str] =
+    &["peng_lambda", "ood_quantile", "td_lambda", "holdout_fraction", "real_ratio", "halt_quantile"];
 const POSITIVE: &[&str] = &["max_grad_norm", "actor_max_grad_norm"];
 
 fn check_value(key: &str, v: &toml::Value) -> std::result::Result<(), String> {

@@ -12,15 +12,10 @@
 //! the paper tunes h ∈ {1, 5} and λ ∈ {0.5, 1, 5} per dataset. Predicted states terminate by
 //! the env's rule (MOPO's per-env termination functions) where it has one.
 
-use burn::module::Module;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::dynamics::{DynamicsConfig, DynamicsModel, TerminationRule, mixed_batch, rollout, start_states};
+use super::dynamics::{DynamicsConfig, ModelBasedSac, ModelStep, RolloutPlan, TerminationRule, sac_config};
 use super::offline::{OfflineAlgorithm, OfflineData};
-use super::replay::Replay;
-use super::sac::{Sac, SacConfig};
 use crate::nn::Actor;
 use crate::nn::checkpoint::ActorKind;
 
@@ -77,88 +72,42 @@ impl MopoConfig {
         }
         self.model.check()
     }
-
-    /// SAC with this config's knobs (the rest are SAC's online-only settings, unused offline).
-    pub fn sac(&self) -> SacConfig {
-        SacConfig {
-            hidden: self.hidden.clone(),
-            actor_lr: self.actor_lr,
-            critic_lr: self.critic_lr,
-            alpha_lr: self.alpha_lr,
-            gamma: self.gamma,
-            tau: self.tau,
-            batch_size: self.batch_size,
-            ..SacConfig::default()
-        }
-    }
 }
 
 pub struct Mopo {
     pub cfg: MopoConfig,
-    pub model: DynamicsModel,
-    sac: Sac,
-    buffer: Replay,
-    rng: ChaCha8Rng,
-    updates: u64,
-    /// Mean penalty λ·max_i ‖σ_i‖ of the last rollout.
-    last_penalty: f64,
+    pub learner: ModelBasedSac,
 }
 
 impl Mopo {
     /// Fits the dynamics ensemble on `data` (the slow part of construction), then sets up SAC;
     /// `termination` is the env's rule for predicted states (None: the model's learned head).
     pub fn new(data: &OfflineData, cfg: MopoConfig, seed: u64, termination: Option<TerminationRule>) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(1);
-        let mut model = DynamicsModel::fit(data, &cfg.model, &mut rng);
-        model.termination = termination;
-        let capacity = cfg.rollout_batch_size * cfg.rollout_length * cfg.retain_rollouts;
-        Self {
-            sac: Sac::new(data.observation_dim, data.action_dim, cfg.sac(), seed),
-            buffer: Replay::new(data.observation_dim, data.action_dim, capacity),
-            model,
-            rng,
-            updates: 0,
-            last_penalty: 0.0,
-            cfg,
-        }
-    }
-
-    fn refill(&mut self, data: &OfflineData) {
-        let starts = start_states(data, self.cfg.rollout_batch_size, &mut self.rng);
-        let lambda = self.cfg.penalty_coef as f32;
-        let shape = |s: &super::dynamics::ModelStep, r: usize| (s.rewards[r] - lambda * s.aleatoric[r], false);
-        let od = data.observation_dim;
-        let sac = &mut self.sac;
-        let mut act = |obs: &[f32]| sac.act(obs, obs.len() / od, false);
-        let (_, aleatoric, _) =
-            rollout(&self.model, starts, self.cfg.rollout_length, &mut act, &shape, &mut self.buffer, &mut self.rng);
-        self.last_penalty = lambda as f64 * aleatoric;
+        let sac =
+            sac_config(&cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), cfg.gamma, cfg.tau, cfg.batch_size);
+        let plan = RolloutPlan {
+            length: cfg.rollout_length,
+            starts: cfg.rollout_batch_size,
+            every: cfg.rollout_every,
+            retain: cfg.retain_rollouts,
+            real_ratio: cfg.real_ratio,
+        };
+        Self { learner: ModelBasedSac::new(data, &cfg.model, sac, plan, seed, termination), cfg }
     }
 }
 
 impl OfflineAlgorithm for Mopo {
     fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
-        if self.updates.is_multiple_of(self.cfg.rollout_every.max(1)) {
-            self.refill(data);
-        }
-        self.updates += 1;
-        let b = mixed_batch(data, &self.buffer, self.cfg.batch_size, self.cfg.real_ratio, &mut self.rng);
-        let s = self.sac.update(&b);
-        let holdout = self.model.holdout_mse.iter().sum::<f64>() / self.model.holdout_mse.len().max(1) as f64;
-        vec![
-            ("critic_loss", s.critic_loss),
-            ("actor_loss", s.actor_loss),
-            ("alpha", s.alpha),
-            ("penalty", self.last_penalty),
-            ("model_holdout_mse", holdout),
-            ("model_updates", self.model.updates as f64),
-            ("model_transitions", self.buffer.len() as f64),
-        ]
+        let lambda = self.cfg.penalty_coef as f32;
+        let penalized = |s: &ModelStep, r: usize| (s.rewards[r] - lambda * s.aleatoric[r], false);
+        let mut metrics = self.learner.update(data, &penalized);
+        // λ·max_i ‖σ_i‖ averaged over the last rollout's steps.
+        metrics.insert(3, ("penalty", lambda as f64 * self.learner.last_rollout.aleatoric));
+        metrics
     }
 
     fn actor(&self) -> Actor {
-        Actor::Gaussian(self.sac.actor.valid())
+        self.learner.actor()
     }
 
     fn actor_layout(&self) -> (Vec<usize>, ActorKind) {

@@ -17,6 +17,7 @@ use crate::algorithms::cql::{Cql, CqlConfig};
 use crate::algorithms::dynamics::TerminationRule;
 use crate::algorithms::iql::{Iql, IqlConfig};
 use crate::algorithms::mopo::{Mopo, MopoConfig};
+use crate::algorithms::morel::{Morel, MorelConfig};
 use crate::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, episode_length};
 use crate::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::algorithms::voce::{Voce, VoceConfig};
@@ -49,6 +50,7 @@ pub enum OfflineAlgo {
     Bear,
     BearLag,
     Mopo,
+    Morel,
     Cpq,
     Coptidice,
     CCrr,
@@ -251,6 +253,15 @@ pub fn build(
             |d, c| {
                 c.check().map_err(Error::Invalid)?;
                 Ok(Mopo::new(d, c, seed, termination))
+            },
+        ),
+        OfflineAlgo::Morel => make(
+            config,
+            flat,
+            |c: &MorelConfig| c.normalize_observations,
+            |d, c| {
+                c.check().map_err(Error::Invalid)?;
+                Ok(Morel::new(d, c, seed, termination))
             },
         ),
         OfflineAlgo::BearLag => make(
