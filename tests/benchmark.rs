@@ -92,8 +92,11 @@ fn cells_resume_and_the_report_regenerates_byte_for_byte() {
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok && err.contains("1 cells finished, 1 to run") && err.contains("restarting bc-safe"), "{err}");
     let longer = smoke_file(&dir, 120);
-    let (ok, _, err) = offsafe(&["bench", "--suite", longer.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (ok, stdout, err) = offsafe(&["bench", "--suite", longer.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok && err.contains("0 cells finished, 2 to run"), "{err}");
+    // The report scores the new budget's cells and leaves the old ones out, saying so.
+    assert!(stdout.contains("2 cells trained for another budget than their track's `steps` left out"), "{stdout}");
+    assert!(stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -199,5 +202,30 @@ fn a_job_array_runs_one_listed_cell_per_task_and_the_report_joins_them() {
     assert!(!ok && err.contains("--cell 2: the selection has 2 cells"), "{err}");
     let (ok, _, err) = offsafe(&["bench", "--suite", "quick", "--out", o, "--list-cells"]);
     assert!(!ok && err.contains("--list-cells: `quick` is a suite"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A bench folder holding two finished cells for one (track, dataset, algorithm, κ, seed) — a
+/// stale one beside the current one — is refused by the report, naming both, instead of
+/// scoring whichever it reads last.
+#[test]
+fn the_report_refuses_a_stale_cell_beside_the_current_one() {
+    let board = Path::new("results/leaderboard");
+    let dir = fresh_dir("stale");
+    std::fs::create_dir_all(dir.join("cells")).unwrap();
+    std::fs::copy(board.join("benchmark.toml"), dir.join("benchmark.toml")).unwrap();
+    let first = std::fs::read_dir(board.join("cells")).unwrap().next().unwrap().unwrap().path();
+    let current = first.file_name().unwrap().to_string_lossy().to_string();
+    std::fs::create_dir_all(dir.join("cells").join(&current)).unwrap();
+    let score = std::fs::read_to_string(first.join("score.json")).unwrap();
+    std::fs::write(dir.join("cells").join(&current).join("score.json"), &score).unwrap();
+    let (ok, _, err) = offsafe(&["report", dir.to_str().unwrap(), "--out", dir.join("board").to_str().unwrap()]);
+    assert!(ok, "one cell reports: {err}");
+    let stale = "00000000000000ff";
+    std::fs::create_dir_all(dir.join("cells").join(stale)).unwrap();
+    std::fs::write(dir.join("cells").join(stale).join("score.json"), score.replace(&current, stale)).unwrap();
+    let (ok, _, err) = offsafe(&["report", dir.to_str().unwrap(), "--out", dir.join("board").to_str().unwrap()]);
+    assert!(!ok, "two cells for one seed must be refused");
+    assert!(err.contains(&current) && err.contains(stale) && err.contains("stale"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,7 +5,8 @@
 //! optimized in that pessimistic MDP:
 //!   r̃(s, a) = −κ and terminal   if disc(s, a) > τ;   r̂(s, a) otherwise
 //! τ = `threshold_scale` × the `halt_quantile` quantile of disc over the dataset's own (s, a)
-//! (up to `threshold_samples` of them), so in-distribution pairs rarely halt.
+//! (up to `threshold_samples` of them). The default 0.9 was chosen on hopper-medium-replay
+//! (results/offline-rl-locomotion.md): at 0.99 the HALT almost never fires.
 //!
 //! Chosen: SAC plans in the pessimistic MDP on short rollouts mixed with dataset transitions,
 //! as MOPO does ([`super::mopo`]; MOReL: NPG on model rollouts of the episode's length), so the
@@ -51,7 +52,7 @@ impl Default for MorelConfig {
     fn default() -> Self {
         Self {
             halt_penalty: 100.0,
-            halt_quantile: 0.99,
+            halt_quantile: 0.9,
             threshold_scale: 1.0,
             threshold_samples: 5000,
             rollout_length: 5,

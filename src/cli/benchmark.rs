@@ -655,6 +655,29 @@ pub fn run_report(a: ReportArgs) -> Result<()> {
     Ok(())
 }
 
+/// Two finished cells for one (track, dataset, algorithm, κ, seed) are a current one and a stale
+/// one, made under another config, dataset or binary (their hashes differ): which one to score
+/// is not for the report to guess, so it refuses and names both.
+fn check_one_cell_per_seed(cells_dir: &Path, cells: &[CellScore]) -> Result<()> {
+    let mut seen: std::collections::BTreeMap<(&str, &str, &str, String, u64), &str> = Default::default();
+    for c in cells {
+        let key = (c.track.as_str(), c.dataset.as_str(), c.algorithm.as_str(), format!("{:?}", c.cost_limit), c.seed);
+        if let Some(other) = seen.insert(key, &c.cell) {
+            let kappa = c.cost_limit.map_or("—".to_string(), |k| k.to_string());
+            return Err(Error::Invalid(format!(
+                "{} holds two finished cells for track {}, dataset {}, algorithm {}, κ {kappa}, seed {}: {other} and {}; one was made under another config, dataset or binary: remove the stale folder",
+                cells_dir.display(),
+                c.track,
+                c.dataset,
+                c.algorithm,
+                c.seed,
+                c.cell
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Reads `dir`'s benchmark file and finished cells and writes each track's `<track>.md`,
 /// `<track>.csv` and `<track>.svg` to `out`; returns what it wrote.
 pub fn report(dir: &Path, out: &Path) -> Result<String> {
@@ -674,6 +697,12 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
             cells.push(CellScore::parse(&p.display().to_string(), &bytes)?);
         }
     }
+    // Cells of another budget than their track's (a changed `steps`) are not this benchmark's.
+    let budget = |c: &CellScore| bench.track.iter().find(|t| t.name == c.track).map(|t| t.steps);
+    let before = cells.len();
+    cells.retain(|c| c.submitted || budget(c).is_none_or(|s| s == c.steps));
+    let other_budget = before - cells.len();
+    check_one_cell_per_seed(&cells_dir, &cells)?;
     let refs = ReferenceScores::embedded()?;
     std::fs::create_dir_all(out).map_err(|e| Error::Write { path: out.display().to_string(), source: e })?;
     let same = dir.canonicalize().ok() == out.canonicalize().ok();
@@ -712,6 +741,9 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
         for d in leaderboard::unplaced(g, &cells) {
             said.push(format!("{}: cells of dataset `{d}`, which the benchmark file does not list, left out", g.name));
         }
+    }
+    if other_budget > 0 {
+        said.push(format!("{other_budget} cells trained for another budget than their track's `steps` left out"));
     }
     said.push(format!(
         "{} cells took {:.0} s in all (each on one worker); wrote {}",
