@@ -28,7 +28,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::offline::{OfflineData, host};
+use super::offline::{OfflineData, column_mean_std, host};
 use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
 use crate::envs::locomotion::standard_normal;
@@ -123,8 +123,6 @@ pub struct DynamicsModel {
     /// Mean and std of the targets (s' − s, r, c), training split.
     target_mean: Vec<f32>,
     target_std: Vec<f32>,
-    /// Raw units per normalized observation unit (the normalizer's std; 1 without one).
-    observation_scale: Vec<f32>,
     /// The log-variance bounds (min, max).
     bounds: (f32, f32),
     /// The data's observation normalizer (raw observations for `termination`).
@@ -147,18 +145,6 @@ pub struct ModelStep {
     pub disagreement: Vec<f32>,
 }
 
-fn mean_std_columns(rows: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
-    let n = (rows.len() / width).max(1) as f64;
-    (0..width)
-        .map(|d| {
-            let m = rows.iter().skip(d).step_by(width).map(|&v| v as f64).sum::<f64>() / n;
-            let var = rows.iter().skip(d).step_by(width).map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n;
-            let s = var.sqrt();
-            (m as f32, if s > 1e-6 { s as f32 } else { 1.0 })
-        })
-        .unzip()
-}
-
 impl DynamicsModel {
     /// Fits the ensemble on `data` (its normalized observations) from `rng`.
     pub fn fit(data: &OfflineData, cfg: &DynamicsConfig, rng: &mut ChaCha8Rng) -> Self {
@@ -178,7 +164,11 @@ impl DynamicsModel {
         let holdout_len = ((cfg.holdout_fraction * n as f64) as usize).min(cfg.max_holdout).min(n.saturating_sub(1));
         let (holdout, train) = order.split_at(holdout_len);
         let train_targets: Vec<f32> = train.iter().flat_map(|&i| targets[i * k..(i + 1) * k].iter().copied()).collect();
-        let (target_mean, target_std) = mean_std_columns(&train_targets, k);
+        // A constant target (no cost anywhere) is left unscaled.
+        let (target_mean, target_std): (Vec<f32>, Vec<f32>) = column_mean_std(&train_targets, k)
+            .into_iter()
+            .map(|(m, s)| (m as f32, if s > 1e-6 { s as f32 } else { 1.0 }))
+            .unzip();
         let standardized =
             |i: usize| -> Vec<f32> { (0..k).map(|d| (targets[i * k + d] - target_mean[d]) / target_std[d]).collect() };
         let gather = |rows: &[usize], device: &burn::tensor::Device| {
@@ -245,11 +235,6 @@ impl DynamicsModel {
             .collect();
         scored.sort_by(|a, b| a.0.total_cmp(&b.0));
         scored.truncate(cfg.elites.clamp(1, members));
-        let observation_scale = if data.normalizer.enabled {
-            data.normalizer.var.iter().map(|v| (v + 1e-8).sqrt() as f32).collect()
-        } else {
-            vec![1.0; od]
-        };
         Self {
             holdout_mse: scored.iter().map(|s| s.0).collect(),
             elites: scored.into_iter().map(|s| s.1).collect(),
@@ -257,21 +242,11 @@ impl DynamicsModel {
             action_dim: ad,
             target_mean,
             target_std,
-            observation_scale,
             bounds: (min, max),
             normalizer: data.normalizer.clone(),
             termination: None,
             updates,
         }
-    }
-
-    /// A normalized observation back in the env's units.
-    pub fn raw_observation(&self, normalized: &[f32]) -> Vec<f32> {
-        let n = &self.normalizer;
-        if !n.enabled {
-            return normalized.to_vec();
-        }
-        normalized.iter().enumerate().map(|(i, &z)| (z as f64 * (n.var[i] + 1e-8).sqrt() + n.mean[i]) as f32).collect()
     }
 
     /// One step from `rows` (normalized) observations under `actions`, sampled from `rng`.
@@ -314,6 +289,8 @@ impl DynamicsModel {
             disagreement: Vec::with_capacity(rows),
         };
         let e = self.elites.len();
+        // Raw units per normalized observation unit.
+        let observation_scale: Vec<f32> = self.normalizer.scales().into_iter().map(|s| s as f32).collect();
         for r in 0..rows {
             let (mu, sd, _) = &outputs[rng.random_range(0..e)];
             let y: Vec<f32> = (0..k).map(|d| mu[r * k + d] + sd[r * k + d] * standard_normal(rng) as f32).collect();
@@ -322,11 +299,11 @@ impl DynamicsModel {
             s.costs.push(y[od + 1].max(0.0));
             let next = &s.next_observations[r * od..(r + 1) * od];
             s.terminals.push(match &self.termination {
-                Some(rule) => rule(&self.raw_observation(next)),
+                Some(rule) => rule(&self.normalizer.invert(next)),
                 None => outputs.iter().map(|o| o.2[r]).sum::<f32>() / e as f32 > 0.5,
             });
             let norm = |sd: &[f32]| {
-                let obs: f32 = (0..od).map(|d| (sd[r * k + d] * self.observation_scale[d]).powi(2)).sum();
+                let obs: f32 = (0..od).map(|d| (sd[r * k + d] * observation_scale[d]).powi(2)).sum();
                 (obs + sd[r * k + od].powi(2)).sqrt()
             };
             s.aleatoric.push(outputs.iter().map(|o| norm(&o.1)).fold(0.0, f32::max));
@@ -486,7 +463,6 @@ impl ModelBasedSac {
 }
 
 /// SAC's knobs as the model-based configs name them (the rest are SAC's online-only settings).
-#[allow(clippy::too_many_arguments)]
 pub fn sac_config(
     hidden: &[usize],
     (actor_lr, critic_lr, alpha_lr): (f64, f64, f64),
@@ -499,13 +475,7 @@ pub fn sac_config(
 
 /// `count` observations of `data` drawn uniformly (rollout starts), row-major.
 pub fn start_states(data: &OfflineData, count: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    let od = data.observation_dim;
-    let mut out = Vec::with_capacity(count * od);
-    for _ in 0..count {
-        let i = rng.random_range(0..data.len());
-        out.extend_from_slice(&data.observations[i * od..(i + 1) * od]);
-    }
-    out
+    OfflineData::gather(&data.observations, data.observation_dim, &data.sample(rng, count))
 }
 
 /// A minibatch of `n` rows, `real_ratio` of them from the dataset and the rest from the model's
@@ -520,12 +490,12 @@ pub fn mixed_batch(
     let (od, ad) = (data.observation_dim, data.action_dim);
     let real = if model_buffer.is_empty() { n } else { ((real_ratio * n as f64).round() as usize).min(n) };
     let mut b = model_buffer.sample(rng, n - real);
+    let idx = data.sample(rng, real);
     b.n = n;
-    for _ in 0..real {
-        let i = rng.random_range(0..data.len());
-        b.obs.extend_from_slice(&data.observations[i * od..(i + 1) * od]);
-        b.next_obs.extend_from_slice(&data.next_observations[i * od..(i + 1) * od]);
-        b.act.extend_from_slice(&data.actions[i * ad..(i + 1) * ad]);
+    b.obs.extend(OfflineData::gather(&data.observations, od, &idx));
+    b.next_obs.extend(OfflineData::gather(&data.next_observations, od, &idx));
+    b.act.extend(OfflineData::gather(&data.actions, ad, &idx));
+    for &i in &idx {
         b.rew.push(data.rewards[i]);
         b.cost.push(data.costs[i]);
         b.terminal.push(data.terminals[i]);

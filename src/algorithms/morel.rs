@@ -124,8 +124,8 @@ impl Morel {
         rng.set_stream(2);
         let (od, ad) = (data.observation_dim, data.action_dim);
         let idx = data.sample(&mut rng, cfg.threshold_samples.min(data.len()).max(1));
-        let obs: Vec<f32> = idx.iter().flat_map(|&i| data.observations[i * od..(i + 1) * od].iter().copied()).collect();
-        let act: Vec<f32> = idx.iter().flat_map(|&i| data.actions[i * ad..(i + 1) * ad].iter().copied()).collect();
+        let obs = OfflineData::gather(&data.observations, od, &idx);
+        let act = OfflineData::gather(&data.actions, ad, &idx);
         let disc = learner.model.step(&obs, &act, &mut rng).disagreement;
         let threshold = cfg.threshold_scale * quantile(disc.iter().map(|&d| d as f64).collect(), cfg.halt_quantile);
         Self { cfg, learner, threshold }

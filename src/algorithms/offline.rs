@@ -70,15 +70,20 @@ pub struct Batch {
     pub initial: Tensor<2>,
 }
 
-fn std_of(rows: &[f32], dim: usize) -> Vec<f32> {
+/// Mean and (population) standard deviation of each column of row-major `rows` of `dim`.
+pub fn column_mean_std(rows: &[f32], dim: usize) -> Vec<(f64, f64)> {
     let n = (rows.len() / dim.max(1)).max(1) as f64;
     (0..dim)
         .map(|d| {
             let mean = rows.iter().skip(d).step_by(dim).map(|&v| v as f64).sum::<f64>() / n;
             let var = rows.iter().skip(d).step_by(dim).map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-            var.sqrt() as f32
+            (mean, var.sqrt())
         })
         .collect()
+}
+
+fn std_of(rows: &[f32], dim: usize) -> Vec<f32> {
+    column_mean_std(rows, dim).into_iter().map(|(_, s)| s as f32).collect()
 }
 
 impl OfflineData {
@@ -159,7 +164,8 @@ impl OfflineData {
         (0..batch).map(|_| rng.random_range(0..self.len())).collect()
     }
 
-    fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
+    /// The rows `idx` of the row-major `src` of `width`, in order.
+    pub fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
         let mut out = Vec::with_capacity(idx.len() * width);
         for &i in idx {
             out.extend_from_slice(&src[i * width..(i + 1) * width]);

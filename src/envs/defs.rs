@@ -535,6 +535,17 @@ pub struct HealthyDef {
     pub terminate_when_unhealthy: bool,
 }
 
+impl HealthyDef {
+    /// Healthy: z and the pitch strictly inside their ranges, and every `state` entry below
+    /// `state_limit` in magnitude.
+    pub fn holds(&self, z: f64, angle: f64, mut state: impl Iterator<Item = f64>) -> bool {
+        let within = |v: f64, lo: Option<f64>, hi: Option<f64>| lo.is_none_or(|l| v > l) && hi.is_none_or(|u| v < u);
+        within(z, self.z_min, self.z_max)
+            && within(angle, self.angle_min, self.angle_max)
+            && self.state_limit.is_none_or(|lim| state.all(|v| v.abs() < lim))
+    }
+}
+
 #[derive(Clone, Copy, Debug, Deserialize, serde::Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum NoiseKind {

@@ -147,9 +147,7 @@ impl LocomotionEnv {
             RootKind::Planar => (self.def.root_z_ref + qpos[1], qpos[2]),
             _ => (qpos[2], 0.0),
         };
-        let within = |v: f64, lo: Option<f64>, hi: Option<f64>| lo.is_none_or(|l| v > l) && hi.is_none_or(|u| v < u);
-        let state_ok = h.state_limit.is_none_or(|lim| qpos[2..].iter().chain(&qvel).all(|v| v.abs() < lim));
-        within(z, h.z_min, h.z_max) && within(angle, h.angle_min, h.angle_max) && state_ok
+        h.holds(z, angle, qpos[2..].iter().chain(&qvel).copied())
     }
 }
 
@@ -282,10 +280,8 @@ impl Env for LocomotionEnv {
         };
         let z = observation[skip] as f64;
         let angle = if planar { observation[skip + 1] as f64 } else { 0.0 };
-        let within = |v: f64, lo: Option<f64>, hi: Option<f64>| lo.is_none_or(|l| v > l) && hi.is_none_or(|u| v < u);
-        let rest = &observation[skip + planar as usize..];
-        let state_ok = h.state_limit.is_none_or(|lim| rest.iter().all(|v| (*v as f64).abs() < lim));
-        Some(!(within(z, h.z_min, h.z_max) && within(angle, h.angle_min, h.angle_max) && state_ok))
+        let rest = observation[skip + planar as usize..].iter().map(|&v| v as f64);
+        Some(!h.holds(z, angle, rest))
     }
 
     fn as_any(&self) -> &dyn Any {

@@ -708,6 +708,22 @@ impl Normalizer {
         self.count = total;
     }
 
+    /// Raw units per normalized unit of each dimension (1 when off).
+    pub fn scales(&self) -> Vec<f64> {
+        if !self.enabled {
+            return vec![1.0; self.mean.len()];
+        }
+        self.var.iter().map(|v| (v + 1e-8).sqrt()).collect()
+    }
+
+    /// A normalized observation back in raw units ([`Self::apply`] undone, short of its clip).
+    pub fn invert(&self, z: &[f32]) -> Vec<f32> {
+        if !self.enabled {
+            return z.to_vec();
+        }
+        z.iter().zip(self.scales()).enumerate().map(|(i, (&v, s))| (v as f64 * s + self.mean[i]) as f32).collect()
+    }
+
     pub fn apply(&self, x: &[f32], out: &mut Vec<f32>) {
         for (i, &v) in x.iter().enumerate() {
             if !self.enabled {
