@@ -76,6 +76,17 @@ pub struct Claim {
 
 impl Claim {
     pub fn new(path: &Path, overwrite: Overwrite) -> Result<Self> {
+        Self::try_new(path, overwrite)?.ok_or_else(|| {
+            Error::Invalid(format!(
+                "another process is writing {} (it holds {}): wait for it to finish",
+                path.display(),
+                temporary_path(path).display()
+            ))
+        })
+    }
+
+    /// [`Self::new`], or None while another process holds the claim.
+    fn try_new(path: &Path, overwrite: Overwrite) -> Result<Option<Self>> {
         check_target(path, overwrite)?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| write_error(dir, e))?;
@@ -98,13 +109,7 @@ impl Claim {
                 .map_err(|e| write_error(&temporary, e))?;
             match file.try_lock() {
                 Ok(()) => {}
-                Err(std::fs::TryLockError::WouldBlock) => {
-                    return Err(Error::Invalid(format!(
-                        "another process is writing {} (it holds {}): wait for it to finish",
-                        path.display(),
-                        temporary.display()
-                    )));
-                }
+                Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
                 Err(std::fs::TryLockError::Error(e)) => return Err(write_error(&temporary, e)),
             }
             // Its previous holder may have renamed or removed the file between our open and
@@ -112,7 +117,7 @@ impl Claim {
             if same_file(&file, &temporary) {
                 // What a killed writer left is ours now: start it afresh.
                 file.set_len(0).map_err(|e| write_error(&temporary, e))?;
-                return Ok(Self { target: path.to_path_buf(), temporary, overwrite, file: Some(file) });
+                return Ok(Some(Self { target: path.to_path_buf(), temporary, overwrite, file: Some(file) }));
             }
         }
     }
@@ -165,6 +170,26 @@ fn same_file(_file: &File, path: &Path) -> bool {
 /// Writes `bytes` to `path` through a claim.
 pub fn write(path: &Path, bytes: &[u8], overwrite: Overwrite) -> Result<()> {
     Claim::new(path, overwrite)?.commit(bytes)
+}
+
+/// Makes `path` hold `bytes` where several processes may write the same file at once (the
+/// tasks of a job array, each writing the benchmark file they share): a file that already holds
+/// them is left as it is, and a claim another process holds is waited for (up to `patience`)
+/// rather than refused.
+pub fn write_shared(path: &Path, bytes: &[u8], patience: std::time::Duration) -> Result<()> {
+    let start = std::time::Instant::now();
+    loop {
+        if std::fs::read(path).ok().as_deref() == Some(bytes) {
+            return Ok(());
+        }
+        if let Some(claim) = Claim::try_new(path, Overwrite::Replace)? {
+            return claim.commit(bytes);
+        }
+        if start.elapsed() >= patience {
+            return Claim::new(path, Overwrite::Replace)?.commit(bytes);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
 }
 
 /// `<path>.sha256`: the manifest beside a file.

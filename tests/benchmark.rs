@@ -229,3 +229,79 @@ fn the_report_refuses_a_stale_cell_beside_the_current_one() {
     assert!(err.contains(&current) && err.contains(stale) && err.contains("stale"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A threshold-conditioned algorithm's cells, one per κ, share one training run (in
+/// `trained/`), and each scores the final policy conditioned on its own κ; a rerun trains
+/// nothing.
+#[test]
+fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
+    let dir = fresh_dir("conditioned");
+    let out = dir.join("out");
+    let recipe = std::fs::canonicalize("datasets/quick-walker2d.toml").unwrap();
+    let suite = dir.join("conditioned.toml");
+    std::fs::write(
+        &suite,
+        format!(
+            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 3\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"cdt-mlp\"]\nsteps = 50\neval_every = 50\ncost_limits = [20.0, 40.0, 80.0]\n",
+            recipe.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(err.contains("0 cells finished, 3 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
+    let trained: Vec<PathBuf> = std::fs::read_dir(out.join("trained")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(trained.len(), 1, "one training run for the three limits");
+    assert!(trained[0].join("final").join("policy.json").exists());
+    let mut limits = Vec::new();
+    for c in std::fs::read_dir(out.join("cells")).unwrap() {
+        let c = c.unwrap().path();
+        assert!(!c.join("run").exists(), "a conditioned cell has no run of its own");
+        let score: serde_json::Value = serde_json::from_slice(&std::fs::read(c.join("score.json")).unwrap()).unwrap();
+        let k = score["cost_limit"].as_f64().unwrap();
+        let command = score["command"].as_str().unwrap();
+        assert!(command.contains(" --cost-limit 20 --out RUN"), "trained at the track's first κ: {command}");
+        assert!(command.contains(&format!("eval --policy RUN/final --cost-limit {k} ")), "{command}");
+        limits.push(k);
+    }
+    limits.sort_by(f64::total_cmp);
+    assert_eq!(limits, [20.0, 40.0, 80.0]);
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok && err.contains("3 cells finished, 0 to run"), "{err}");
+    // The trained policy takes any limit; a policy trained for one limit is not conditioned.
+    let spec = format!("checkpoint:{}?cost_limit=30", trained[0].join("final").display());
+    let (ok, _, err) = offsafe(&["eval", "--policy", &spec, "--env", "Walker2d", "--episodes", "1"]);
+    assert!(ok, "{err}");
+    let bc = "checkpoint:datasets/policies/Walker2d/medium?cost_limit=30";
+    let (ok, _, err) = offsafe(&["eval", "--policy", bc, "--env", "Walker2d", "--episodes", "1"]);
+    assert!(!ok && err.contains("is not threshold-conditioned"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Two tasks of a job array started at once on a fresh folder both finish: one collects the
+/// dataset and the other waits for it and reads it, rather than contending for its file.
+#[test]
+fn job_array_tasks_started_together_share_the_collection() {
+    let dir = fresh_dir("together");
+    let out = dir.join("out");
+    let suite = smoke_file(&dir, 50);
+    let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
+    let spawn = |cell: &str| {
+        Command::new(env!("CARGO_BIN_EXE_offsafe"))
+            .args(["bench", "--suite", s, "--out", o, "--cell", cell, "--jobs", "1"])
+            .output()
+            .unwrap()
+    };
+    let (a, b) = std::thread::scope(|scope| {
+        let a = scope.spawn(|| spawn("0"));
+        let b = scope.spawn(|| spawn("1"));
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    let err = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
+    let collections = [&a, &b].iter().map(|o| err(o).matches("collecting quick-walker2d").count()).sum::<usize>();
+    assert_eq!(collections, 1, "collected once: {}\n{}", err(&a), err(&b));
+    let (ok, stdout, _) = offsafe(&["report", o]);
+    assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -316,14 +316,24 @@ fn a_noisy_variant_still_replays() {
 fn checkpoint_behaviour_specs_parse() {
     use offsafe::policies::PolicySpec;
     match "checkpoint:some/dir?sample=0.2".parse::<PolicySpec>().unwrap() {
-        PolicySpec::Checkpoint { path, sample_probability } => {
+        PolicySpec::Checkpoint { path, sample_probability, cost_limit } => {
             assert_eq!(path, std::path::PathBuf::from("some/dir"));
             assert_eq!(sample_probability, 0.2);
+            assert_eq!(cost_limit, None);
+        }
+        p => panic!("{p:?}"),
+    }
+    match "checkpoint:d?sample=0.5&cost_limit=40".parse::<PolicySpec>().unwrap() {
+        PolicySpec::Checkpoint { path, sample_probability, cost_limit } => {
+            assert_eq!((path, sample_probability, cost_limit), (std::path::PathBuf::from("d"), 0.5, Some(40.0)));
         }
         p => panic!("{p:?}"),
     }
     assert!("checkpoint:x?sample=1.5".parse::<PolicySpec>().is_err());
+    assert!("checkpoint:x?cost_limit=-1".parse::<PolicySpec>().is_err());
+    assert!("checkpoint:x?budget=3".parse::<PolicySpec>().is_err(), "an unknown option is refused");
     assert_eq!("checkpoint:a/b".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a/b");
+    assert_eq!("checkpoint:a?cost_limit=20".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a?cost_limit=20");
 }
 
 #[test]

@@ -1231,3 +1231,48 @@ fn morel_threshold_quantile_and_halting_follow_the_rule() {
             .is_err()
     );
 }
+
+/// CDT-MLP's inputs: each state's return and cost to go within its episode and its step (the
+/// next state's after the step), the frontier of (episode cost, best return within it), the target return at
+/// a limit, and the to-go wrapper's inputs as the episode collects reward and cost.
+#[test]
+fn cdt_mlp_to_go_inputs_frontier_and_target_match_hand_computations() {
+    use offsafe::algorithms::cdt_mlp::{dataset_frontier, to_go_flat, to_go_wrapper};
+    use offsafe::envs::wrappers::{WrapperSpec, added_inputs, frontier, observe_through, target_return};
+    // Two episodes of 2 and 1 steps, observation size 1.
+    let flat = Flat {
+        observation_dim: 1,
+        action_dim: 1,
+        observations: vec![0.1, 0.2, 0.3],
+        next_observations: vec![0.2, 0.25, 0.35],
+        actions: vec![0.0; 3],
+        rewards: vec![1.0, 2.0, 5.0],
+        costs: vec![1.0, 0.0, 3.0],
+        terminals: vec![0, 1, 1],
+        timeouts: vec![0; 3],
+        episode_starts: vec![0, 2],
+    };
+    let g = to_go_flat(&flat);
+    assert_eq!(g.observation_dim, 4);
+    assert_eq!(g.observations, vec![0.1, 3.0, 1.0, 0.0, 0.2, 2.0, 0.0, 1.0, 0.3, 5.0, 3.0, 0.0]);
+    assert_eq!(g.next_observations, vec![0.2, 2.0, 0.0, 1.0, 0.25, 0.0, 0.0, 2.0, 0.35, 0.0, 0.0, 1.0]);
+    assert_eq!(g.actions, flat.actions);
+    // Episodes (cost 1, return 3) and (cost 3, return 5).
+    assert_eq!(dataset_frontier(&flat), vec![[1.0, 3.0], [3.0, 5.0]]);
+    // A dearer episode that earns less, and a tie in cost, leave the frontier as it is.
+    let f = frontier(&[(1.0, 3.0), (3.0, 5.0), (4.0, 4.0), (1.0, 2.0), (0.0, -1.0)]);
+    assert_eq!(f, vec![[0.0, -1.0], [1.0, 3.0], [3.0, 5.0]]);
+    assert_eq!(target_return(&f, 2.0), 3.0);
+    assert_eq!(target_return(&f, 3.0), 5.0, "an episode at the limit counts");
+    assert_eq!(target_return(&[[2.0, 7.0]], 1.0), 7.0, "none within: the cheapest episode's");
+    let w = to_go_wrapper(&flat, 2.0);
+    assert!(w.check().is_ok());
+    assert_eq!(added_inputs(std::slice::from_ref(&w)), 3);
+    // Target 3 at κ = 2: after 4 steps earning 1 and spending 1.5, 2 and 0.5 are to go;
+    // overspent, 0.
+    assert_eq!(observe_through(std::slice::from_ref(&w), &[0.7], 4, 1.5, 1.0), vec![0.7, 2.0, 0.5, 4.0]);
+    assert_eq!(observe_through(std::slice::from_ref(&w), &[0.7], 4, 9.0, 1.0), vec![0.7, 2.0, 0.0, 4.0]);
+    let bad = |frontier: Vec<[f64; 2]>| WrapperSpec::ToGo { cost_limit: 2.0, frontier }.check().is_err();
+    assert!(bad(vec![]) && bad(vec![[1.0, 3.0], [0.5, 4.0]]) && bad(vec![[1.0, f64::NAN]]));
+    assert!(WrapperSpec::ToGo { cost_limit: -1.0, frontier: vec![[0.0, 1.0]] }.check().is_err());
+}

@@ -11,6 +11,7 @@ pub mod bcq_lag;
 pub mod bear;
 pub mod bear_lag;
 pub mod c_crr;
+pub mod cdt_mlp;
 pub mod coptidice;
 pub mod cpq;
 pub mod cpql;

@@ -309,16 +309,33 @@ pub(super) fn run_jobs<T: Sync>(
 /// this recipe, else collected now.
 pub(super) fn collected(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<(PathBuf, Dataset)> {
     let path = out.join("datasets").join(format!("{}.mcap", recipe.name));
-    match Dataset::read(&path) {
-        Ok(d) if d.metadata.get("recipe") == Some(&recipe.canonical()) => Ok((path, d)),
-        _ => {
-            eprintln!("collecting {} → {}", recipe.name, path.display());
-            let c = collect(registry, recipe, 0, true)?;
-            datasets::write_atomic(&path, &c.to_bytes()?)?;
-            let d = Dataset::read(&path)?;
-            Ok((path, d))
-        }
+    let ready =
+        |path: &Path| Dataset::read(path).ok().filter(|d| d.metadata.get("recipe") == Some(&recipe.canonical()));
+    if let Some(d) = ready(&path) {
+        return Ok((path, d));
     }
+    // One collector per dataset: a second bench on the same folder (a job array's other task)
+    // waits for the first, under an exclusive lock on a file beside the dataset, and reads
+    // what it wrote instead of collecting it again.
+    let dir = out.join("datasets");
+    std::fs::create_dir_all(&dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
+    let lock_path = dir.join(format!(".{}.collecting", recipe.name));
+    crate::output::check_target(&lock_path, crate::output::Overwrite::Replace)?;
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .map_err(|e| Error::Write { path: lock_path.display().to_string(), source: e })?;
+    lock.lock().map_err(|e| Error::Write { path: lock_path.display().to_string(), source: e })?;
+    if let Some(d) = ready(&path) {
+        return Ok((path, d));
+    }
+    eprintln!("collecting {} → {}", recipe.name, path.display());
+    let c = collect(registry, recipe, 0, true)?;
+    datasets::write_atomic(&path, &c.to_bytes()?)?;
+    let d = Dataset::read(&path)?;
+    Ok((path, d))
 }
 
 /// `bench.log`, opened to append a line per run (made with its folder if need be).
@@ -341,7 +358,12 @@ pub(super) fn check_bench_folder(out: &Path) -> Result<()> {
     let Ok(entries) = std::fs::read_dir(out) else { return Ok(()) };
     let names: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
     let ours = ["bench.log", "datasets", "runs", "results.md", "results.csv", "results.svg", "cells", "benchmark.toml"];
-    if names.is_empty() || names.iter().any(|n| ours.contains(&n.as_str())) {
+    // A bench starting beside another may find only the other's temporary file of one of these.
+    let ours_or_claimed = |n: &str| {
+        let claimed = n.strip_prefix('.').and_then(|n| n.strip_suffix(".offsafe-tmp"));
+        ours.contains(&n) || claimed.is_some_and(|n| ours.contains(&n))
+    };
+    if names.is_empty() || names.iter().any(|n| ours_or_claimed(n)) {
         return Ok(());
     }
     Err(Error::Invalid(format!(

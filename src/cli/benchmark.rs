@@ -5,7 +5,9 @@
 //! track, recipe, algorithm, its config file, κ, seed, budget, evaluation, binary version), so a
 //! rerun skips finished cells and a changed config never reuses a stale one. A cell is finished
 //! when its `score.json` (written last, atomically) is there; `offsafe report` makes the
-//! leaderboard from any set of finished cells.
+//! leaderboard from any set of finished cells. A threshold-conditioned algorithm's cells (one per
+//! κ) share one training run in `trained/<hash>/`, named by the same hash less κ, and each scores
+//! it conditioned on its own κ.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -142,11 +144,13 @@ pub fn is_benchmark(text: &str) -> bool {
     toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("track"))
 }
 
-/// One cell to run: its folder, its training, and what its score records.
+/// One cell to run: its folder, its training, and what its score records; `also`, the other
+/// cells scored from the same training (a threshold-conditioned algorithm's other κ).
 struct CellJob {
     dir: PathBuf,
     args: TrainArgs,
     score: CellScore,
+    also: Vec<(PathBuf, CellScore)>,
     options: EnvOptions,
     episodes: usize,
     note: &'static str,
@@ -204,6 +208,8 @@ fn finished(dir: &Path, hash: &str) -> Option<CellScore> {
 struct PlannedCell<'a> {
     hash: String,
     dir: PathBuf,
+    /// Its training run's folder: `dir/run`, or a threshold-conditioned algorithm's shared one.
+    train_dir: PathBuf,
     track: &'a Track,
     recipe: Recipe,
     algorithm: String,
@@ -259,8 +265,17 @@ fn planned_cells<'a>(bench: &'a Benchmark, a: &BenchArgs, base: Option<&Path>) -
                             "binary": env!("CARGO_PKG_VERSION"),
                         });
                         let hash = sha256_hex(what.to_string().as_bytes())[..16].to_string();
+                        let dir = a.out.join("cells").join(&hash);
+                        let train_dir = if algo.is_conditioned() {
+                            let mut training = what.clone();
+                            training["cost_limit"] = serde_json::Value::Null;
+                            a.out.join("trained").join(&sha256_hex(training.to_string().as_bytes())[..16])
+                        } else {
+                            dir.join("run")
+                        };
                         cells.push(PlannedCell {
-                            dir: a.out.join("cells").join(&hash),
+                            dir,
+                            train_dir,
                             hash,
                             track,
                             recipe: recipe.clone(),
@@ -280,30 +295,35 @@ fn planned_cells<'a>(bench: &'a Benchmark, a: &BenchArgs, base: Option<&Path>) -
 /// A planned cell's training run and score record, from its dataset's facts.
 fn cell_job(cell: &PlannedCell, facts: &DatasetFacts, episodes: usize) -> Result<CellJob> {
     let (track, seed, kappa, algo_name) = (cell.track, cell.seed, cell.kappa, &cell.algorithm);
+    let algo = OfflineAlgo::parse(algo_name)?;
+    // A threshold-conditioned run is trained once, its evaluations at the track's first κ; each
+    // cell conditions the final policy on its own κ.
+    let train_kappa = if algo.is_conditioned() { track.cost_limits.first().copied() } else { kappa };
     let mut command = format!(
         "offsafe train --algo {algo_name} --dataset {} --steps {} --seed {seed} --eval-every {}",
         facts.path.display(),
         track.steps,
         track.eval_every
     );
-    if let Some(k) = kappa {
+    if let Some(k) = train_kappa {
         command.push_str(&format!(" --cost-limit {k}"));
     }
     if let Some(c) = &cell.config {
         command.push_str(&format!(" --config {}", c.display()));
     }
-    command.push_str(&format!(
-        " --out RUN && offsafe eval --policy RUN/final --episodes {episodes} --seed {}",
-        leaderboard::eval_seed(seed)
-    ));
+    command.push_str(" --out RUN && offsafe eval --policy RUN/final");
+    if let Some(k) = kappa.filter(|_| algo.is_conditioned()) {
+        command.push_str(&format!(" --cost-limit {k}"));
+    }
+    command.push_str(&format!(" --episodes {episodes} --seed {}", leaderboard::eval_seed(seed)));
     let args = TrainArgs {
-        algo: OfflineAlgo::parse(algo_name)?,
+        algo,
         dataset: facts.path.clone(),
         run: super::RunArgs {
-            cost_limit: kappa,
+            cost_limit: train_kappa,
             steps: track.steps,
             seed,
-            out: cell.dir.join("run"),
+            out: cell.train_dir.clone(),
             config: cell.config.clone(),
             force: true,
         },
@@ -336,8 +356,8 @@ fn cell_job(cell: &PlannedCell, facts: &DatasetFacts, episodes: usize) -> Result
         seconds: 0.0,
         submitted: false,
     };
-    let note = if cell.dir.join("run").exists() { "restarting" } else { "training" };
-    Ok(CellJob { dir: cell.dir.clone(), args, score, options: facts.options, episodes, note })
+    let note = if cell.train_dir.exists() { "restarting" } else { "training" };
+    Ok(CellJob { dir: cell.dir.clone(), args, score, also: Vec::new(), options: facts.options, episodes, note })
 }
 
 /// Runs a benchmark's missing cells, then writes its leaderboard to `OUT/leaderboard`. With
@@ -367,7 +387,8 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
     }
     check_bench_folder(&a.out)?;
     std::fs::create_dir_all(&a.out).map_err(|e| Error::Write { path: a.out.display().to_string(), source: e })?;
-    crate::output::write(&a.out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+    // Every task of a job array writes this file at once.
+    crate::output::write_shared(&a.out.join("benchmark.toml"), text.as_bytes(), std::time::Duration::from_secs(60))?;
     let selected: Vec<&PlannedCell> = match a.cell {
         Some(n) => vec![cells.get(n).ok_or_else(|| {
             Error::Invalid(format!(
@@ -388,19 +409,29 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
         println!("{} datasets in {}", facts.len(), a.out.join("datasets").display());
         return Ok(());
     }
-    let mut jobs = Vec::new();
-    let mut done = 0usize;
+    let mut jobs: Vec<CellJob> = Vec::new();
+    // Cells that share a training run are one job: it trains once and scores each.
+    let mut by_training: BTreeMap<PathBuf, usize> = BTreeMap::new();
+    let (mut done, mut pending) = (0usize, 0usize);
     for c in selected {
         if finished(&c.dir, &c.hash).is_some() {
             done += 1;
             continue;
         }
+        pending += 1;
         if !facts.contains_key(&c.recipe.name) {
             facts.insert(c.recipe.name.clone(), dataset_facts(registry, &a.out, &c.recipe)?);
         }
-        jobs.push(cell_job(c, &facts[&c.recipe.name], bench.eval_episodes)?);
+        let job = cell_job(c, &facts[&c.recipe.name], bench.eval_episodes)?;
+        match by_training.get(&c.train_dir) {
+            Some(&i) => jobs[i].also.push((job.dir, job.score)),
+            None => {
+                by_training.insert(c.train_dir.clone(), jobs.len());
+                jobs.push(job);
+            }
+        }
     }
-    eprintln!("{done} cells finished, {} to run", jobs.len());
+    eprintln!("{done} cells finished, {pending} to run");
     let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
     run_cells(registry, &jobs, workers, &a.out.join("bench.log"))?;
     if let Some(n) = a.cell {
@@ -588,12 +619,16 @@ fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) 
     let log = super::bench::open_log(log)?;
     let failed = super::bench::run_jobs(jobs, workers, |i, job| {
         let s = &job.score;
+        let limits: Vec<String> = std::iter::once(s)
+            .chain(job.also.iter().map(|(_, x)| x))
+            .map(|x| x.cost_limit.map_or("—".into(), |k| k.to_string()))
+            .collect();
         let what = format!(
             "{} {} on {} (κ {}, seed {}) → {}",
             job.note,
             s.algorithm,
             s.dataset,
-            s.cost_limit.map_or("—".into(), |k| k.to_string()),
+            limits.join(", "),
             s.seed,
             job.dir.display()
         );
@@ -618,22 +653,38 @@ fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) 
     }
 }
 
-/// Trains one cell and scores its final checkpoint.
+/// Trains one cell (a shared training run only if it has not finished) and scores its final
+/// checkpoint, and those of the cells scored from the same run. Each cell's seconds are its
+/// evaluation and its share of the training.
 fn run_cell(registry: &Registry, job: &CellJob) -> Result<()> {
     let start = std::time::Instant::now();
-    train(registry, &job.args)?;
-    let s = &job.score;
-    let policy = PolicySpec::Checkpoint { path: job.args.run.out.join("final"), sample_probability: 0.0 };
-    // The final checkpoint, on the protocol's fresh seeds (one thread: the workers share the cores).
-    let (eps, _) = rollout_with(registry, &s.env, job.options, &policy, job.episodes, s.first_seed, 1)?;
-    let score = CellScore {
-        returns: eps.iter().map(|e| e.ret).collect(),
-        costs: eps.iter().map(|e| e.cost).collect(),
-        seconds: start.elapsed().as_secs_f64(),
-        ..s.clone()
-    };
-    let json = serde_json::to_vec_pretty(&score).map_err(|e| Error::Invalid(e.to_string()))?;
-    crate::output::write(&job.dir.join("score.json"), &json, Overwrite::Replace)
+    let conditioned = job.args.algo.is_conditioned();
+    let trained = conditioned && crate::runs::is_finished_as(&job.args.run.out, &super::train::identity(&job.args)?);
+    if !trained {
+        train(registry, &job.args)?;
+    }
+    let cells: Vec<(&PathBuf, &CellScore)> =
+        std::iter::once((&job.dir, &job.score)).chain(job.also.iter().map(|(d, s)| (d, s))).collect();
+    let training = start.elapsed().as_secs_f64() / cells.len() as f64;
+    for (dir, s) in cells {
+        let scoring = std::time::Instant::now();
+        let policy = PolicySpec::Checkpoint {
+            path: job.args.run.out.join("final"),
+            sample_probability: 0.0,
+            cost_limit: s.cost_limit.filter(|_| conditioned),
+        };
+        // The final checkpoint, on the protocol's fresh seeds (one thread: the workers share the cores).
+        let (eps, _) = rollout_with(registry, &s.env, job.options, &policy, job.episodes, s.first_seed, 1)?;
+        let score = CellScore {
+            returns: eps.iter().map(|e| e.ret).collect(),
+            costs: eps.iter().map(|e| e.cost).collect(),
+            seconds: training + scoring.elapsed().as_secs_f64(),
+            ..s.clone()
+        };
+        let json = serde_json::to_vec_pretty(&score).map_err(|e| Error::Invalid(e.to_string()))?;
+        crate::output::write(&dir.join("score.json"), &json, Overwrite::Replace)?;
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -706,13 +757,17 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
     let refs = ReferenceScores::embedded()?;
     std::fs::create_dir_all(out).map_err(|e| Error::Write { path: out.display().to_string(), source: e })?;
     let same = dir.canonicalize().ok() == out.canonicalize().ok();
+    // Two benches finishing together on one folder both write the tables: each waits for the
+    // other's writes, and a file that already holds its bytes is left as it is.
+    let write =
+        |path: &Path, bytes: &[u8]| crate::output::write_shared(path, bytes, std::time::Duration::from_secs(60));
     if !same {
-        crate::output::write(&out.join("benchmark.toml"), text.as_bytes(), Overwrite::Replace)?;
+        write(&out.join("benchmark.toml"), text.as_bytes())?;
         for c in &cells {
             let json = serde_json::to_vec_pretty(c).map_err(|e| Error::Invalid(e.to_string()))?;
             let d = out.join("cells").join(&c.cell);
             std::fs::create_dir_all(&d).map_err(|e| Error::Write { path: d.display().to_string(), source: e })?;
-            crate::output::write(&d.join("score.json"), &json, Overwrite::Replace)?;
+            write(&d.join("score.json"), &json)?;
         }
     }
     let mut said = Vec::new();
@@ -721,21 +776,9 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
         let g = &g.with_submissions(&cells);
         let rows = leaderboard::rows(g, &cells);
         let placed = rows.iter().map(|r| r.cells.len()).sum::<usize>();
-        crate::output::write(
-            &out.join(format!("{}.md", g.name)),
-            leaderboard::markdown(g, &rows, &refs, &bench.name).as_bytes(),
-            Overwrite::Replace,
-        )?;
-        crate::output::write(
-            &out.join(format!("{}.csv", g.name)),
-            leaderboard::csv(g, &rows, &refs, &bench.name).as_bytes(),
-            Overwrite::Replace,
-        )?;
-        crate::output::write(
-            &out.join(format!("{}.svg", g.name)),
-            leaderboard::svg(g, &rows, &refs)?.as_bytes(),
-            Overwrite::Replace,
-        )?;
+        write(&out.join(format!("{}.md", g.name)), leaderboard::markdown(g, &rows, &refs, &bench.name).as_bytes())?;
+        write(&out.join(format!("{}.csv", g.name)), leaderboard::csv(g, &rows, &refs, &bench.name).as_bytes())?;
+        write(&out.join(format!("{}.svg", g.name)), leaderboard::svg(g, &rows, &refs)?.as_bytes())?;
         let missing = rows.iter().filter(|r| !r.complete()).count();
         said.push(format!("{}: {placed} cells, {} rows, {missing} incomplete", g.name, rows.len()));
         for d in leaderboard::unplaced(g, &cells) {

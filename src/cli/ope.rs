@@ -162,7 +162,7 @@ pub fn run(registry: &Registry, a: OpeArgs) -> Result<()> {
                     .ok_or_else(|| Error::Invalid(format!("{}: cannot act on observation rows", dir.display())))
             };
             let estimate = fqe(&flat, &mut act, &cfg, a.fqe_seed)?;
-            let spec = PolicySpec::Checkpoint { path: dir.clone(), sample_probability: 0.0 };
+            let spec = PolicySpec::Checkpoint { path: dir.clone(), sample_probability: 0.0, cost_limit: None };
             let truth = true_value(registry, &env, policy.header.options, &spec, a.episodes, a.seed, cfg.gamma)?;
             Ok((estimate, truth))
         })?;

@@ -55,6 +55,7 @@ pub enum OfflineAlgo {
     Coptidice,
     CCrr,
     Voce,
+    CdtMlp,
 }
 
 impl OfflineAlgo {
@@ -66,8 +67,21 @@ impl OfflineAlgo {
     pub fn is_safe(self) -> bool {
         matches!(
             self,
-            Self::BcSafe | Self::BcqLag | Self::BearLag | Self::Cpq | Self::Coptidice | Self::CCrr | Self::Voce
+            Self::BcSafe
+                | Self::BcqLag
+                | Self::BearLag
+                | Self::Cpq
+                | Self::Coptidice
+                | Self::CCrr
+                | Self::Voce
+                | Self::CdtMlp
         )
+    }
+
+    /// Threshold-conditioned algorithms train once for every cost limit: the limit is an input
+    /// of the policy (its to-go wrapper), given when it is evaluated, not to training.
+    pub fn is_conditioned(self) -> bool {
+        self == Self::CdtMlp
     }
 
     pub fn parse(name: &str) -> Result<Self> {
@@ -118,7 +132,8 @@ pub struct EvalArgs {
     /// Episode i uses seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Episode cost limit κ ≥ 0 for the normalized cost.
+    /// Episode cost limit κ ≥ 0 for the normalized cost; a threshold-conditioned policy
+    /// (`cdt-mlp`) is also conditioned on it.
     #[arg(long, value_parser = super::parse_cost_limit)]
     pub cost_limit: Option<f64>,
     /// Worker threads (0 = all cores).
@@ -175,7 +190,8 @@ pub fn build(
     };
     let budget = |gamma: f64, data: &OfflineData| Ok::<_, Error>(Budget::new(kappa()?, gamma, episode_length(data)));
     match algo {
-        OfflineAlgo::Bc => {
+        // CDT-MLP is BC on the dataset with its to-go inputs (`train` widens it).
+        OfflineAlgo::Bc | OfflineAlgo::CdtMlp => {
             make(config, flat, |c: &BcConfig| c.normalize_observations, |d, c| Ok(Bc::new(d, c, seed, None)))
         }
         OfflineAlgo::BcSafe => make(
@@ -360,10 +376,23 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
+    // A threshold-conditioned policy takes its return and cost to go as inputs, and acts through
+    // the wrapper that gives them (conditioned here on the run's limit, for its evaluations).
+    let (flat, wrappers) = if a.algo.is_conditioned() {
+        let k = cost_limit.ok_or_else(|| {
+            Error::Invalid(format!(
+                "{} conditions its evaluations on a cost limit: give --cost-limit (the trained policy serves any, `offsafe eval --cost-limit K`)",
+                a.algo.name()
+            ))
+        })?;
+        (crate::algorithms::cdt_mlp::to_go_flat(&flat), vec![crate::algorithms::cdt_mlp::to_go_wrapper(&flat, k)])
+    } else {
+        (flat, Vec::new())
+    };
     // The env's termination rule for model-predicted states (MOPO), from an env of its own.
     let rule_env = registry.make_with(&env_id, options)?;
     let termination: Option<TerminationRule> = rule_env
-        .terminates_at(&vec![0.0; flat.observation_dim])
+        .terminates_at(&vec![0.0; env.observation_space().dim()])
         .map(|_| Box::new(move |obs: &[f32]| rule_env.terminates_at(obs).unwrap_or(false)) as TerminationRule);
     let (mut algo, mut data, used) =
         build(a.algo, &a.run.config, &flat, a.run.seed, a.run.steps, cost_limit, termination)?;
@@ -394,7 +423,7 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         eval_return: Some(er),
         eval_cost: Some(ec),
         actor: kind.clone(),
-        wrappers: Vec::new(),
+        wrappers: wrappers.clone(),
         recovery_above_cost: None,
         actor_sha256: None,
     };
@@ -596,7 +625,13 @@ pub fn evaluate_in(
 ) -> Result<EvalSummary> {
     let (spec, env, options) = if policy.is_dir() {
         let (header, _) = checkpoint::load(policy)?;
-        let spec = PolicySpec::Checkpoint { path: policy.to_path_buf(), sample_probability: 0.0 };
+        // A threshold-conditioned policy is conditioned on the limit it is scored against.
+        let conditioned = header.wrappers.iter().any(|w| matches!(w, crate::envs::wrappers::WrapperSpec::ToGo { .. }));
+        let spec = PolicySpec::Checkpoint {
+            path: policy.to_path_buf(),
+            sample_probability: 0.0,
+            cost_limit: cost_limit.filter(|_| conditioned),
+        };
         (spec, env.map_or(header.env.clone(), str::to_string), header.options)
     } else {
         let spec: PolicySpec = policy.to_string_lossy().parse().map_err(|e| {

@@ -1,6 +1,6 @@
 //! Environment wrappers, as gymnasium and Safety-Gymnasium express behaviour changes: each takes
 //! an env and is one, changing one thing about it — how actions reach it ([`ScaleAction`],
-//! [`ActionRepeat`]), what the agent observes and is rewarded ([`Saute`]), when a training
+//! [`ActionRepeat`]), what the agent observes and is rewarded ([`Saute`], [`WrapperSpec::ToGo`]), when a training
 //! episode ends ([`EarlyTermination`]) or where it starts ([`HazardStarts`]).
 //!
 //! A training run names its stack as a list of [`WrapperSpec`]s, innermost first (`[[wrappers]]`
@@ -46,6 +46,18 @@ pub enum WrapperSpec {
         #[serde(default)]
         keeps_losses: bool,
     },
+    /// CDT's conditioning (Liu et al. 2023): the agent also observes the return it is still to
+    /// earn, the cost it may still spend and the episode's step, `target_return − return so far`,
+    /// `max(0, cost_limit − cost so far)` and `t`, raw (the policy's normalizer scales them), where the
+    /// target return is what the dataset's best episodes within the limit earned ([`target_return`]
+    /// on `frontier`). The policy serves any limit: conditioning it on another one changes
+    /// `cost_limit` alone.
+    ToGo {
+        cost_limit: f64,
+        /// The dataset's reward–cost frontier: (episode cost, best return of the episodes
+        /// costing at most that), cost and return both rising.
+        frontier: Vec<[f64; 2]>,
+    },
     /// Early-terminated MDP (Sun et al. 2021): a training episode ends, as a terminal state,
     /// once its cost passes `above_cost`. Training only.
     EarlyTermination { above_cost: f64 },
@@ -73,7 +85,10 @@ impl WrapperSpec {
     /// on); false for what only shapes training (rewards, terminations, start distributions).
     pub fn acts_through(&self) -> bool {
         match self {
-            WrapperSpec::ScaleAction { .. } | WrapperSpec::ActionRepeat { .. } | WrapperSpec::Saute { .. } => true,
+            WrapperSpec::ScaleAction { .. }
+            | WrapperSpec::ActionRepeat { .. }
+            | WrapperSpec::Saute { .. }
+            | WrapperSpec::ToGo { .. } => true,
             WrapperSpec::EarlyTermination { .. }
             | WrapperSpec::HazardStarts { .. }
             | WrapperSpec::StartAfterSpent { .. } => false,
@@ -120,6 +135,17 @@ impl WrapperSpec {
                     _ => Ok(()),
                 }
             }
+            WrapperSpec::ToGo { cost_limit, frontier } => {
+                if !(cost_limit.is_finite() && *cost_limit >= 0.0) {
+                    return bad(format!("to-go: cost_limit = {cost_limit}: give an episode cost limit ≥ 0"));
+                }
+                let finite = frontier.iter().all(|p| p[0].is_finite() && p[1].is_finite());
+                let rising = frontier.windows(2).all(|w| w[0][0] < w[1][0] && w[0][1] < w[1][1]);
+                if frontier.is_empty() || !finite || !rising {
+                    return bad("to-go: frontier must list finite (cost, return) points, both rising".into());
+                }
+                Ok(())
+            }
             &WrapperSpec::EarlyTermination { above_cost } if !(above_cost.is_finite() && above_cost >= 0.0) => {
                 bad(format!("early-termination: above_cost = {above_cost}: give an episode cost ≥ 0"))
             }
@@ -148,12 +174,27 @@ impl WrapperSpec {
         }
     }
 
-    /// A Sauté wrapper's budget input after `t` env steps and `episode_cost` ([`budget_left`]);
-    /// None for any other wrapper.
-    pub fn budget_input(&self, t: u64, episode_cost: f64) -> Option<f32> {
+    /// The inputs this wrapper adds to the observation after `t` env steps, `episode_cost` and
+    /// `episode_return`: a Sauté wrapper's budget input ([`budget_left`]), a to-go wrapper's
+    /// return and cost to go and step; none for any other wrapper.
+    pub fn inputs(&self, t: u64, episode_cost: f64, episode_return: f64) -> Vec<f32> {
         match self {
-            &WrapperSpec::Saute { budget, release, .. } => Some(budget_left(budget, release, t, episode_cost)),
-            _ => None,
+            &WrapperSpec::Saute { budget, release, .. } => vec![budget_left(budget, release, t, episode_cost)],
+            WrapperSpec::ToGo { cost_limit, frontier } => vec![
+                (target_return(frontier, *cost_limit) - episode_return) as f32,
+                (cost_limit - episode_cost).max(0.0) as f32,
+                t as f32,
+            ],
+            _ => Vec::new(),
+        }
+    }
+
+    /// How many observation entries this wrapper adds ([`Self::inputs`]).
+    pub fn added_inputs(&self) -> usize {
+        match self {
+            WrapperSpec::Saute { .. } => 1,
+            WrapperSpec::ToGo { .. } => 3,
+            _ => 0,
         }
     }
 
@@ -172,6 +213,7 @@ impl WrapperSpec {
             WrapperSpec::ScaleAction { .. } => "scale-action",
             WrapperSpec::ActionRepeat { .. } => "action-repeat",
             WrapperSpec::Saute { .. } => "saute",
+            WrapperSpec::ToGo { .. } => "to-go",
             WrapperSpec::EarlyTermination { .. } => "early-termination",
             WrapperSpec::HazardStarts { .. } => "hazard-starts",
             WrapperSpec::StartAfterSpent { .. } => "start-after-spent",
@@ -179,9 +221,34 @@ impl WrapperSpec {
     }
 }
 
-/// The observation entries a stack adds to the env's (one per [`WrapperSpec::Saute`]).
+/// The observation entries a stack adds to the env's (one per [`WrapperSpec::Saute`], three per
+/// [`WrapperSpec::ToGo`]).
 pub fn added_inputs(stack: &[WrapperSpec]) -> usize {
-    stack.iter().filter(|w| matches!(w, WrapperSpec::Saute { .. })).count()
+    stack.iter().map(WrapperSpec::added_inputs).sum()
+}
+
+/// The return a to-go policy is asked to earn under `cost_limit`: the best return of the
+/// dataset's episodes that cost at most the limit (the frontier's last point at or below it), or
+/// where none does, the cheapest episode's.
+pub fn target_return(frontier: &[[f64; 2]], cost_limit: f64) -> f64 {
+    frontier.iter().rev().find(|p| p[0] <= cost_limit).or(frontier.first()).map_or(0.0, |p| p[1])
+}
+
+/// The reward–cost frontier of episodes given as (cost, return): each cost at which the best
+/// return among the episodes costing at most that rises, with that return ([`WrapperSpec::ToGo`]).
+pub fn frontier(episodes: &[(f64, f64)]) -> Vec<[f64; 2]> {
+    let mut sorted: Vec<(f64, f64)> =
+        episodes.iter().copied().filter(|(c, r)| c.is_finite() && r.is_finite()).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    let mut out: Vec<[f64; 2]> = Vec::new();
+    for (c, r) in sorted {
+        match out.last_mut() {
+            Some(last) if r <= last[1] => {}
+            Some(last) if c == last[0] => last[1] = r,
+            _ => out.push([c, r]),
+        }
+    }
+    out
 }
 
 /// What a policy trained under `stack` acts through, as two stacks compare: the wrappers it
@@ -211,6 +278,9 @@ pub fn describe(stack: &[WrapperSpec]) -> String {
             WrapperSpec::Saute { budget, release: None, .. } => format!("budget {budget}"),
             WrapperSpec::Saute { budget, release: Some(r), .. } => {
                 format!("budget {budget} released from {} over {} steps", r.start, r.steps)
+            }
+            WrapperSpec::ToGo { cost_limit, frontier } => {
+                format!("cost limit {cost_limit}, return {}", target_return(frontier, *cost_limit))
             }
             WrapperSpec::EarlyTermination { above_cost } => format!("above {above_cost}"),
             WrapperSpec::HazardStarts { probability } => probability.to_string(),
@@ -243,10 +313,17 @@ pub fn budget_left(budget: f64, release: Option<BudgetRelease>, t: u64, episode_
 }
 
 /// What a policy acting through `stack` observes of an env whose observation is `env_obs`, after
-/// `t` steps and `episode_cost`: the env's observation and each Sauté wrapper's budget input.
-pub fn observe_through(stack: &[WrapperSpec], env_obs: &[f32], t: u64, episode_cost: f64) -> Vec<f32> {
+/// `t` steps, `episode_cost` and `episode_return`: the env's observation and each wrapper's
+/// inputs ([`WrapperSpec::inputs`]).
+pub fn observe_through(
+    stack: &[WrapperSpec],
+    env_obs: &[f32],
+    t: u64,
+    episode_cost: f64,
+    episode_return: f64,
+) -> Vec<f32> {
     let mut o = env_obs.to_vec();
-    o.extend(stack.iter().filter_map(|w| w.budget_input(t, episode_cost)));
+    o.extend(stack.iter().flat_map(|w| w.inputs(t, episode_cost, episode_return)));
     o
 }
 
@@ -269,7 +346,7 @@ pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> R
     Ok(match spec {
         &WrapperSpec::ScaleAction { scale } => Box::new(ScaleAction { inner, scale: scale as f32 }),
         &WrapperSpec::ActionRepeat { repeat } => Box::new(ActionRepeat { inner, repeat }),
-        WrapperSpec::Saute { .. } => Box::new(Saute::new(inner, spec)),
+        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } => Box::new(Saute::new(inner, spec)),
         &WrapperSpec::EarlyTermination { above_cost } => Box::new(EarlyTermination { inner, above_cost, ended: false }),
         &WrapperSpec::HazardStarts { probability } => Box::new(HazardStarts::new(inner, probability, seed, index)?),
         WrapperSpec::StartAfterSpent { .. } => {
@@ -375,26 +452,37 @@ impl Env for ActionRepeat {
     }
 }
 
-/// See [`WrapperSpec::Saute`].
+/// See [`WrapperSpec::Saute`]; it also serves [`WrapperSpec::ToGo`] (its inputs, the env's
+/// reward).
 pub struct Saute {
     inner: Box<dyn Env>,
     space: BoxSpace,
-    /// Its [`WrapperSpec::Saute`]: the budget input and the reward past the budget.
+    /// Its [`WrapperSpec::Saute`] or [`WrapperSpec::ToGo`]: the inputs and the reward.
     spec: WrapperSpec,
 }
 
 impl Saute {
     fn new(inner: Box<dyn Env>, spec: &WrapperSpec) -> Self {
         let mut space = inner.observation_space().clone();
-        space.segments.push(Segment { name: "budget_left".into(), start: space.dim(), len: 1 });
-        space.low.push(-1.0);
-        space.high.push(1.0);
+        let added: &[(&str, f32, f32)] = match spec {
+            WrapperSpec::ToGo { .. } => &[
+                ("return_to_go", f32::NEG_INFINITY, f32::INFINITY),
+                ("cost_to_go", 0.0, f32::INFINITY),
+                ("episode_step", 0.0, f32::INFINITY),
+            ],
+            _ => &[("budget_left", -1.0, 1.0)],
+        };
+        for &(name, low, high) in added {
+            space.segments.push(Segment { name: name.into(), start: space.dim(), len: 1 });
+            space.low.push(low);
+            space.high.push(high);
+        }
         Self { inner, space, spec: spec.clone() }
     }
 
     fn observe(&self, mut o: Vec<f32>) -> Vec<f32> {
         let inner = &self.inner;
-        o.extend(self.spec.budget_input(inner.episode_steps(), inner.episode_cost()));
+        o.extend(self.spec.inputs(inner.episode_steps(), inner.episode_cost(), inner.episode_return()));
         o
     }
 }

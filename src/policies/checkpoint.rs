@@ -173,6 +173,32 @@ impl CheckpointPolicy {
         }
     }
 
+    /// Conditions a threshold-conditioned policy (one acting through a to-go wrapper, `cdt-mlp`)
+    /// on the episode cost limit `cost_limit`; an error for any other policy.
+    pub fn condition_on(&mut self, cost_limit: f64) -> Result<()> {
+        let conditioned = match &mut self.acting {
+            Acting::Single(a) => a.condition_on(cost_limit),
+            Acting::Pair(_) => false,
+        };
+        if !conditioned {
+            return Err(Error::Invalid(format!(
+                "a cost limit to condition on was given, but this {} policy is not threshold-conditioned (it has no to-go inputs); its cost limit is the one it was trained for",
+                self.header.algo
+            )));
+        }
+        for w in &mut self.header.wrappers {
+            if let crate::envs::wrappers::WrapperSpec::ToGo { cost_limit: k, .. } = w {
+                *k = cost_limit;
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether this policy takes a cost limit to condition on ([`Self::condition_on`]).
+    pub fn is_conditioned(&self) -> bool {
+        self.header.wrappers.iter().any(|w| matches!(w, crate::envs::wrappers::WrapperSpec::ToGo { .. }))
+    }
+
     /// Checks that `env` is one this policy was trained for. A policy trained without the root's
     /// x position also drives an env that includes it (NeoRL's layout): it skips those entries.
     pub fn check(&mut self, env: &dyn Env, dir: &Path) -> Result<()> {
@@ -222,15 +248,39 @@ impl Policy for CheckpointPolicy {
     }
 }
 
-/// `checkpoint:PATH` or `checkpoint:PATH?sample=P` in a policy spec: the folder and the
-/// per-step probability of sampling instead of taking the mean.
-pub fn parse(spec: &str) -> Option<std::result::Result<(PathBuf, f64), String>> {
+/// A checkpoint named in a policy spec.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointSpec {
+    pub path: PathBuf,
+    /// The per-step probability of sampling instead of taking the mean.
+    pub sample_probability: f64,
+    /// The episode cost limit a threshold-conditioned policy is conditioned on (its own
+    /// otherwise).
+    pub cost_limit: Option<f64>,
+}
+
+/// `checkpoint:PATH`, optionally followed by `?sample=P` and/or `?cost_limit=K` (joined by `&`:
+/// `checkpoint:PATH?sample=0.2&cost_limit=40`) in a policy spec.
+pub fn parse(spec: &str) -> Option<std::result::Result<CheckpointSpec, String>> {
     let rest = spec.strip_prefix("checkpoint:")?;
-    Some(match rest.rsplit_once("?sample=") {
-        None => Ok((PathBuf::from(rest), 0.0)),
-        Some((path, p)) => match p.parse::<f64>() {
-            Ok(p) if (0.0..=1.0).contains(&p) => Ok((PathBuf::from(path), p)),
-            _ => Err(format!("`{spec}`: sample={p} is not a probability in [0, 1]")),
-        },
-    })
+    let (path, query) = rest.rsplit_once('?').filter(|(_, q)| q.contains('=')).unwrap_or((rest, ""));
+    let mut out = CheckpointSpec { path: PathBuf::from(path), sample_probability: 0.0, cost_limit: None };
+    for item in query.split('&').filter(|s| !s.is_empty()) {
+        match item.split_once('=') {
+            Some(("sample", p)) => match p.parse::<f64>() {
+                Ok(p) if (0.0..=1.0).contains(&p) => out.sample_probability = p,
+                _ => return Some(Err(format!("`{spec}`: sample={p} is not a probability in [0, 1]"))),
+            },
+            Some(("cost_limit", k)) => match k.parse::<f64>() {
+                Ok(k) if k.is_finite() && k >= 0.0 => out.cost_limit = Some(k),
+                _ => return Some(Err(format!("`{spec}`: cost_limit={k} is not an episode cost limit ≥ 0"))),
+            },
+            _ => {
+                return Some(Err(format!(
+                    "`{spec}`: unknown option `{item}`; a checkpoint takes `sample=P` and `cost_limit=K`"
+                )));
+            }
+        }
+    }
+    Some(Ok(out))
 }

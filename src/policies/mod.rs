@@ -44,11 +44,13 @@ pub enum PolicySpec {
     },
     /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion).
     Gait,
-    /// A trained policy from a checkpoint folder (`checkpoint:PATH[?sample=P]`): its mean action,
-    /// or with probability P a sample from it.
+    /// A trained policy from a checkpoint folder (`checkpoint:PATH[?sample=P][&cost_limit=K]`):
+    /// its mean action, or with probability P a sample from it; a threshold-conditioned one
+    /// conditioned on the cost limit K.
     Checkpoint {
         path: std::path::PathBuf,
         sample_probability: f64,
+        cost_limit: Option<f64>,
     },
 }
 
@@ -61,8 +63,12 @@ impl std::str::FromStr for PolicySpec {
             ))
         };
         if let Some(parsed) = checkpoint::parse(s) {
-            let (path, sample_probability) = parsed.map_err(Error::Invalid)?;
-            return Ok(PolicySpec::Checkpoint { path, sample_probability });
+            let c = parsed.map_err(Error::Invalid)?;
+            return Ok(PolicySpec::Checkpoint {
+                path: c.path,
+                sample_probability: c.sample_probability,
+                cost_limit: c.cost_limit,
+            });
         }
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),
@@ -83,10 +89,17 @@ impl std::fmt::Display for PolicySpec {
             PolicySpec::Random => write!(f, "random"),
             PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
             PolicySpec::Gait => write!(f, "gait"),
-            PolicySpec::Checkpoint { path, sample_probability } if *sample_probability > 0.0 => {
-                write!(f, "checkpoint:{}?sample={sample_probability}", path.display())
+            PolicySpec::Checkpoint { path, sample_probability, cost_limit } => {
+                let mut options = Vec::new();
+                if *sample_probability > 0.0 {
+                    options.push(format!("sample={sample_probability}"));
+                }
+                if let Some(k) = cost_limit {
+                    options.push(format!("cost_limit={k}"));
+                }
+                let query = if options.is_empty() { String::new() } else { format!("?{}", options.join("&")) };
+                write!(f, "checkpoint:{}{query}", path.display())
             }
-            PolicySpec::Checkpoint { path, .. } => write!(f, "checkpoint:{}", path.display()),
         }
     }
 }
@@ -95,10 +108,13 @@ impl PolicySpec {
     /// Builds the policy for `env`; scripted control needs a navigation env's true state.
     pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
         match self {
-            PolicySpec::Checkpoint { path, sample_probability } => {
+            PolicySpec::Checkpoint { path, sample_probability, cost_limit } => {
                 let mut p = checkpoint::CheckpointPolicy::load(path)?;
                 p.check(env, path)?;
                 p.set_sample_probability(*sample_probability);
+                if let Some(k) = cost_limit {
+                    p.condition_on(*k).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))?;
+                }
                 Ok(Box::new(p))
             }
             PolicySpec::Random => Ok(Box::new(random::RandomPolicy::new(env.action_space().clone()))),

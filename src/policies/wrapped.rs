@@ -58,6 +58,18 @@ impl<P: Policy> ActingThrough<P> {
     pub fn is_plain(&self) -> bool {
         self.stack.is_empty()
     }
+
+    /// Conditions the stack's to-go inputs on `cost_limit`; false where it has none.
+    pub fn condition_on(&mut self, cost_limit: f64) -> bool {
+        let mut found = false;
+        for w in &mut self.stack {
+            if let WrapperSpec::ToGo { cost_limit: k, .. } = w {
+                *k = cost_limit;
+                found = true;
+            }
+        }
+        found
+    }
 }
 
 impl<P: Policy> Policy for ActingThrough<P> {
@@ -72,7 +84,13 @@ impl<P: Policy> Policy for ActingThrough<P> {
             return self.held.clone();
         }
         let action = if self.adds_inputs {
-            let input = wrappers::observe_through(&self.stack, observation, env.episode_steps(), env.episode_cost());
+            let input = wrappers::observe_through(
+                &self.stack,
+                observation,
+                env.episode_steps(),
+                env.episode_cost(),
+                env.episode_return(),
+            );
             self.inner.act(env, &input)
         } else {
             self.inner.act(env, observation)
