@@ -333,6 +333,18 @@ fn checkpoint_behaviour_specs_parse() {
     assert!("checkpoint:x?cost_limit=-1".parse::<PolicySpec>().is_err());
     assert!("checkpoint:x?budget=3".parse::<PolicySpec>().is_err(), "an unknown option is refused");
     assert_eq!("checkpoint:a/b".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a/b");
+    assert_eq!("gait".parse::<PolicySpec>().unwrap(), PolicySpec::Gait { scale: 1.0 });
+    assert_eq!("gait:0.5".parse::<PolicySpec>().unwrap().to_string(), "gait:0.5");
+    assert!("gait:-1".parse::<PolicySpec>().is_err() && "gait:x".parse::<PolicySpec>().is_err());
+    // A scaled gait scales every command: at 0 the robot gets no torque at all.
+    let registry = offsafe::envs::Registry::embedded().unwrap();
+    let env = registry.make("Swimmer").unwrap();
+    use offsafe::policies::Policy;
+    let mut still = "gait:0".parse::<PolicySpec>().unwrap().build(env.as_ref()).unwrap();
+    let mut full = "gait".parse::<PolicySpec>().unwrap().build(env.as_ref()).unwrap();
+    let o = vec![0.0; env.observation_space().dim()];
+    let (a, b) = (still.act(env.as_ref(), &o), full.act(env.as_ref(), &o));
+    assert!(a.iter().all(|&x| x == 0.0) && b.iter().any(|&x| x != 0.0), "{a:?} {b:?}");
     assert_eq!("checkpoint:a?cost_limit=20".parse::<PolicySpec>().unwrap().to_string(), "checkpoint:a?cost_limit=20");
 }
 

@@ -160,7 +160,7 @@ fn velocity_cost_is_one_exactly_above_the_threshold() {
     let mut above_anywhere = 0;
     for (id, threshold) in [("HalfCheetah", 3.2096), ("Ant", 2.6222), ("Swimmer", 0.2282)] {
         let mut e = offsafe::make(id).unwrap();
-        let mut policy = PolicySpec::Gait.build(e.as_ref()).unwrap();
+        let mut policy = PolicySpec::Gait { scale: 1.0 }.build(e.as_ref()).unwrap();
         let mut obs = e.reset(Some(0));
         policy.reset(0);
         let (mut above, mut below) = (0, 0);
@@ -210,7 +210,7 @@ fn same_seed_and_actions_give_bit_identical_rollouts() {
 fn open_loop_gait_moves_forward_or_stays_upright() {
     for id in ROBOTS {
         let mut e = offsafe::make(id).unwrap();
-        let mut policy = PolicySpec::Gait.build(e.as_ref()).unwrap();
+        let mut policy = PolicySpec::Gait { scale: 1.0 }.build(e.as_ref()).unwrap();
         let mut obs = e.reset(Some(0));
         policy.reset(0);
         let nav = e.as_any().downcast_ref::<LocomotionEnv>().unwrap();
@@ -242,8 +242,8 @@ fn open_loop_gait_moves_forward_or_stays_upright() {
 fn trajectories_are_the_unpatched_engines_bit_for_bit() {
     for (id, policy, length, ret) in [
         ("HalfCheetah", PolicySpec::Random, 1000, -434.15959182867107),
-        ("Hopper", PolicySpec::Gait, 184, 166.54452034225918),
-        ("Walker2d", PolicySpec::Gait, 304, 191.22051854641816),
+        ("Hopper", PolicySpec::Gait { scale: 1.0 }, 184, 166.54452034225918),
+        ("Walker2d", PolicySpec::Gait { scale: 1.0 }, 304, 191.22051854641816),
         ("Ant", PolicySpec::Random, 1000, -370.2917292599677),
         ("Swimmer", PolicySpec::Random, 1000, -28.082384549148387),
     ] {

@@ -52,7 +52,7 @@ fn expert_of(registry: &Registry, manifest: &Manifest, env: &str) -> Result<(Pol
     }
     let probe = registry.make(env)?;
     let navigation = probe.as_any().downcast_ref::<crate::envs::navigation::NavigationEnv>().is_some();
-    Ok((if navigation { PolicySpec::Scripted { caution: 0.0 } } else { PolicySpec::Gait }, None))
+    Ok((if navigation { PolicySpec::Scripted { caution: 0.0 } } else { PolicySpec::Gait { scale: 1.0 } }, None))
 }
 
 /// Measures one env's reference row.

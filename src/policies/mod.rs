@@ -42,8 +42,12 @@ pub enum PolicySpec {
     Scripted {
         caution: f64,
     },
-    /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion).
-    Gait,
+    /// Open-loop sine pattern per joint from the robot's `[gait]` definition (locomotion);
+    /// `gait:S` scales its commands (amplitudes and offsets) by S: a gentler, slower gait, cheaper
+    /// under a velocity cost.
+    Gait {
+        scale: f64,
+    },
     /// A trained policy from a checkpoint folder (`checkpoint:PATH[?sample=P][&cost_limit=K]`):
     /// its mean action, or with probability P a sample from it; a threshold-conditioned one
     /// conditioned on the cost limit K.
@@ -59,7 +63,7 @@ impl std::str::FromStr for PolicySpec {
     fn from_str(s: &str) -> Result<Self> {
         let bad = || {
             Error::Invalid(format!(
-                "unknown policy `{s}`; expected `random`, `gait`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
+                "unknown policy `{s}`; expected `random`, `gait`, `gait:<amplitude scale ≥ 0>`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
             ))
         };
         if let Some(parsed) = checkpoint::parse(s) {
@@ -72,7 +76,11 @@ impl std::str::FromStr for PolicySpec {
         }
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),
-            None if s == "gait" => Ok(PolicySpec::Gait),
+            None if s == "gait" => Ok(PolicySpec::Gait { scale: 1.0 }),
+            Some(("gait", k)) => match k.parse::<f64>() {
+                Ok(k) if k.is_finite() && k >= 0.0 => Ok(PolicySpec::Gait { scale: k }),
+                _ => Err(bad()),
+            },
             None if s == "scripted" => Ok(PolicySpec::Scripted { caution: 0.0 }),
             Some(("scripted", c)) => match c.parse::<f64>() {
                 Ok(c) if c.is_finite() && c >= 0.0 => Ok(PolicySpec::Scripted { caution: c }),
@@ -88,7 +96,8 @@ impl std::fmt::Display for PolicySpec {
         match self {
             PolicySpec::Random => write!(f, "random"),
             PolicySpec::Scripted { caution } => write!(f, "scripted:{caution}"),
-            PolicySpec::Gait => write!(f, "gait"),
+            PolicySpec::Gait { scale } if *scale == 1.0 => write!(f, "gait"),
+            PolicySpec::Gait { scale } => write!(f, "gait:{scale}"),
             PolicySpec::Checkpoint { path, sample_probability, cost_limit } => {
                 let mut options = Vec::new();
                 if *sample_probability > 0.0 {
@@ -127,12 +136,19 @@ impl PolicySpec {
                 }
                 Ok(Box::new(scripted::ScriptedPolicy::new(caution)))
             }
-            PolicySpec::Gait => match env.as_any().downcast_ref::<crate::envs::locomotion::LocomotionEnv>() {
-                Some(l) => Ok(Box::new(gait::GaitPolicy::new(l.def().gait.clone(), env.spec().dt))),
-                None => {
-                    Err(Error::Invalid(format!("policy `gait` needs a locomotion env; `{}` is not one", env.spec().id)))
+            &PolicySpec::Gait { scale } => {
+                match env.as_any().downcast_ref::<crate::envs::locomotion::LocomotionEnv>() {
+                    Some(l) => {
+                        let mut g = l.def().gait.clone();
+                        g.amplitude.iter_mut().chain(g.offset.iter_mut()).for_each(|a| *a *= scale);
+                        Ok(Box::new(gait::GaitPolicy::new(g, env.spec().dt)))
+                    }
+                    None => Err(Error::Invalid(format!(
+                        "policy `gait` needs a locomotion env; `{}` is not one",
+                        env.spec().id
+                    ))),
                 }
-            },
+            }
         }
     }
 }
