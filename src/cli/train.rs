@@ -626,11 +626,10 @@ pub fn evaluate_in(
     let (spec, env, options) = if policy.is_dir() {
         let (header, _) = checkpoint::load(policy)?;
         // A threshold-conditioned policy is conditioned on the limit it is scored against.
-        let conditioned = header.wrappers.iter().any(|w| matches!(w, crate::envs::wrappers::WrapperSpec::ToGo { .. }));
         let spec = PolicySpec::Checkpoint {
             path: policy.to_path_buf(),
             sample_probability: 0.0,
-            cost_limit: cost_limit.filter(|_| conditioned),
+            cost_limit: cost_limit.filter(|_| crate::envs::wrappers::is_conditioned(&header.wrappers)),
         };
         (spec, env.map_or(header.env.clone(), str::to_string), header.options)
     } else {

@@ -1,7 +1,7 @@
 //! Environment wrappers, as gymnasium and Safety-Gymnasium express behaviour changes: each takes
 //! an env and is one, changing one thing about it — how actions reach it ([`ScaleAction`],
-//! [`ActionRepeat`]), what the agent observes and is rewarded ([`Saute`], [`WrapperSpec::ToGo`]), when a training
-//! episode ends ([`EarlyTermination`]) or where it starts ([`HazardStarts`]).
+//! [`ActionRepeat`]), what the agent observes and is rewarded ([`AddedInputs`]: Sauté, to-go),
+//! when a training episode ends ([`EarlyTermination`]) or where it starts ([`HazardStarts`]).
 //!
 //! A training run names its stack as a list of [`WrapperSpec`]s, innermost first (`[[wrappers]]`
 //! in an online config); its checkpoints record the list, and every command rebuilds from it what
@@ -227,6 +227,23 @@ pub fn added_inputs(stack: &[WrapperSpec]) -> usize {
     stack.iter().map(WrapperSpec::added_inputs).sum()
 }
 
+/// Whether a policy acting through `stack` takes a cost limit to condition on (a to-go wrapper).
+pub fn is_conditioned(stack: &[WrapperSpec]) -> bool {
+    stack.iter().any(|w| matches!(w, WrapperSpec::ToGo { .. }))
+}
+
+/// Conditions `stack`'s to-go wrappers on `cost_limit`; false where it has none.
+pub fn condition_on(stack: &mut [WrapperSpec], cost_limit: f64) -> bool {
+    let mut found = false;
+    for w in stack {
+        if let WrapperSpec::ToGo { cost_limit: k, .. } = w {
+            *k = cost_limit;
+            found = true;
+        }
+    }
+    found
+}
+
 /// The return a to-go policy is asked to earn under `cost_limit`: the best return of the
 /// dataset's episodes that cost at most the limit (the frontier's last point at or below it), or
 /// where none does, the cheapest episode's.
@@ -346,7 +363,7 @@ pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> R
     Ok(match spec {
         &WrapperSpec::ScaleAction { scale } => Box::new(ScaleAction { inner, scale: scale as f32 }),
         &WrapperSpec::ActionRepeat { repeat } => Box::new(ActionRepeat { inner, repeat }),
-        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } => Box::new(Saute::new(inner, spec)),
+        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } => Box::new(AddedInputs::new(inner, spec)),
         &WrapperSpec::EarlyTermination { above_cost } => Box::new(EarlyTermination { inner, above_cost, ended: false }),
         &WrapperSpec::HazardStarts { probability } => Box::new(HazardStarts::new(inner, probability, seed, index)?),
         WrapperSpec::StartAfterSpent { .. } => {
@@ -452,16 +469,16 @@ impl Env for ActionRepeat {
     }
 }
 
-/// See [`WrapperSpec::Saute`]; it also serves [`WrapperSpec::ToGo`] (its inputs, the env's
-/// reward).
-pub struct Saute {
+/// The env side of the wrappers that add observation inputs ([`WrapperSpec::inputs`]): Sauté's
+/// budget (and its reward past the budget) and the to-go inputs (with the env's reward).
+pub struct AddedInputs {
     inner: Box<dyn Env>,
     space: BoxSpace,
     /// Its [`WrapperSpec::Saute`] or [`WrapperSpec::ToGo`]: the inputs and the reward.
     spec: WrapperSpec,
 }
 
-impl Saute {
+impl AddedInputs {
     fn new(inner: Box<dyn Env>, spec: &WrapperSpec) -> Self {
         let mut space = inner.observation_space().clone();
         let added: &[(&str, f32, f32)] = match spec {
@@ -487,7 +504,7 @@ impl Saute {
     }
 }
 
-impl Env for Saute {
+impl Env for AddedInputs {
     delegate_env!(exploratory_start);
     fn observation_space(&self) -> &BoxSpace {
         &self.space

@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::Policy;
 use super::handover::HandOver;
 use super::wrapped::ActingThrough;
+use super::{Policy, PolicySpec};
 use crate::envs::Env;
 use crate::error::{Error, Result};
 use crate::nn::checkpoint::{self, PolicyHeader};
@@ -186,17 +186,8 @@ impl CheckpointPolicy {
                 self.header.algo
             )));
         }
-        for w in &mut self.header.wrappers {
-            if let crate::envs::wrappers::WrapperSpec::ToGo { cost_limit: k, .. } = w {
-                *k = cost_limit;
-            }
-        }
+        crate::envs::wrappers::condition_on(&mut self.header.wrappers, cost_limit);
         Ok(())
-    }
-
-    /// Whether this policy takes a cost limit to condition on ([`Self::condition_on`]).
-    pub fn is_conditioned(&self) -> bool {
-        self.header.wrappers.iter().any(|w| matches!(w, crate::envs::wrappers::WrapperSpec::ToGo { .. }))
     }
 
     /// Checks that `env` is one this policy was trained for. A policy trained without the root's
@@ -248,31 +239,20 @@ impl Policy for CheckpointPolicy {
     }
 }
 
-/// A checkpoint named in a policy spec.
-#[derive(Clone, Debug, PartialEq)]
-pub struct CheckpointSpec {
-    pub path: PathBuf,
-    /// The per-step probability of sampling instead of taking the mean.
-    pub sample_probability: f64,
-    /// The episode cost limit a threshold-conditioned policy is conditioned on (its own
-    /// otherwise).
-    pub cost_limit: Option<f64>,
-}
-
 /// `checkpoint:PATH`, optionally followed by `?sample=P` and/or `?cost_limit=K` (joined by `&`:
-/// `checkpoint:PATH?sample=0.2&cost_limit=40`) in a policy spec.
-pub fn parse(spec: &str) -> Option<std::result::Result<CheckpointSpec, String>> {
+/// `checkpoint:PATH?sample=0.2&cost_limit=40`) in a policy spec: a [`PolicySpec::Checkpoint`].
+pub fn parse(spec: &str) -> Option<std::result::Result<PolicySpec, String>> {
     let rest = spec.strip_prefix("checkpoint:")?;
     let (path, query) = rest.rsplit_once('?').filter(|(_, q)| q.contains('=')).unwrap_or((rest, ""));
-    let mut out = CheckpointSpec { path: PathBuf::from(path), sample_probability: 0.0, cost_limit: None };
+    let (mut sample_probability, mut cost_limit) = (0.0, None);
     for item in query.split('&').filter(|s| !s.is_empty()) {
         match item.split_once('=') {
             Some(("sample", p)) => match p.parse::<f64>() {
-                Ok(p) if (0.0..=1.0).contains(&p) => out.sample_probability = p,
+                Ok(p) if (0.0..=1.0).contains(&p) => sample_probability = p,
                 _ => return Some(Err(format!("`{spec}`: sample={p} is not a probability in [0, 1]"))),
             },
             Some(("cost_limit", k)) => match k.parse::<f64>() {
-                Ok(k) if k.is_finite() && k >= 0.0 => out.cost_limit = Some(k),
+                Ok(k) if k.is_finite() && k >= 0.0 => cost_limit = Some(k),
                 _ => return Some(Err(format!("`{spec}`: cost_limit={k} is not an episode cost limit ≥ 0"))),
             },
             _ => {
@@ -282,5 +262,5 @@ pub fn parse(spec: &str) -> Option<std::result::Result<CheckpointSpec, String>> 
             }
         }
     }
-    Some(Ok(out))
+    Some(Ok(PolicySpec::Checkpoint { path: PathBuf::from(path), sample_probability, cost_limit }))
 }

@@ -63,16 +63,11 @@ impl std::str::FromStr for PolicySpec {
     fn from_str(s: &str) -> Result<Self> {
         let bad = || {
             Error::Invalid(format!(
-                "unknown policy `{s}`; expected `random`, `gait`, `gait:<amplitude scale ≥ 0>`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
+                "unknown policy `{s}`; expected `random`, `gait`, `gait:<command scale ≥ 0>`, `scripted`, `scripted:<caution ≥ 0>` (e.g. scripted:1.0) or `checkpoint:<folder>`"
             ))
         };
         if let Some(parsed) = checkpoint::parse(s) {
-            let c = parsed.map_err(Error::Invalid)?;
-            return Ok(PolicySpec::Checkpoint {
-                path: c.path,
-                sample_probability: c.sample_probability,
-                cost_limit: c.cost_limit,
-            });
+            return parsed.map_err(Error::Invalid);
         }
         match s.split_once(':') {
             None if s == "random" => Ok(PolicySpec::Random),

@@ -61,14 +61,7 @@ impl<P: Policy> ActingThrough<P> {
 
     /// Conditions the stack's to-go inputs on `cost_limit`; false where it has none.
     pub fn condition_on(&mut self, cost_limit: f64) -> bool {
-        let mut found = false;
-        for w in &mut self.stack {
-            if let WrapperSpec::ToGo { cost_limit: k, .. } = w {
-                *k = cost_limit;
-                found = true;
-            }
-        }
-        found
+        wrappers::condition_on(&mut self.stack, cost_limit)
     }
 }
 
