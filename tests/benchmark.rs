@@ -232,7 +232,7 @@ fn the_report_refuses_a_stale_cell_beside_the_current_one() {
 
 /// A threshold-conditioned algorithm's cells, one per κ, share one training run (in
 /// `trained/`), and each scores the final policy conditioned on its own κ; a rerun trains
-/// nothing.
+/// nothing. Both such algorithms: CDT-MLP and BC-Safe conditioned.
 #[test]
 fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
     let dir = fresh_dir("conditioned");
@@ -242,17 +242,20 @@ fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
     std::fs::write(
         &suite,
         format!(
-            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 3\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"cdt-mlp\"]\nsteps = 50\neval_every = 50\ncost_limits = [20.0, 40.0, 80.0]\n",
+            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 3\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"cdt-mlp\", \"bc-safe-conditioned\"]\nsteps = 50\neval_every = 50\ncost_limits = [20.0, 40.0, 80.0]\n",
             recipe.to_str().unwrap()
         ),
     )
     .unwrap();
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok, "{err}");
-    assert!(err.contains("0 cells finished, 3 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
+    assert!(err.contains("0 cells finished, 6 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
     let trained: Vec<PathBuf> = std::fs::read_dir(out.join("trained")).unwrap().map(|e| e.unwrap().path()).collect();
-    assert_eq!(trained.len(), 1, "one training run for the three limits");
-    assert!(trained[0].join("final").join("policy.json").exists());
+    assert_eq!(trained.len(), 2, "one training run for the three limits, per algorithm");
+    for t in &trained {
+        let header = std::fs::read_to_string(t.join("final").join("policy.json")).unwrap();
+        assert!(header.contains("\"to-go\"") || header.contains("\"cost-limit\""), "{header}");
+    }
     let mut limits = Vec::new();
     for c in std::fs::read_dir(out.join("cells")).unwrap() {
         let c = c.unwrap().path();
@@ -265,13 +268,15 @@ fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
         limits.push(k);
     }
     limits.sort_by(f64::total_cmp);
-    assert_eq!(limits, [20.0, 40.0, 80.0]);
+    assert_eq!(limits, [20.0, 20.0, 40.0, 40.0, 80.0, 80.0]);
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(ok && err.contains("3 cells finished, 0 to run"), "{err}");
-    // The trained policy takes any limit; a policy trained for one limit is not conditioned.
-    let spec = format!("checkpoint:{}?cost_limit=30", trained[0].join("final").display());
-    let (ok, _, err) = offsafe(&["eval", "--policy", &spec, "--env", "Walker2d", "--episodes", "1"]);
-    assert!(ok, "{err}");
+    assert!(ok && err.contains("6 cells finished, 0 to run"), "{err}");
+    // The trained policies take any limit; a policy trained for one limit is not conditioned.
+    for t in &trained {
+        let spec = format!("checkpoint:{}?cost_limit=30", t.join("final").display());
+        let (ok, _, err) = offsafe(&["eval", "--policy", &spec, "--env", "Walker2d", "--episodes", "1"]);
+        assert!(ok, "{err}");
+    }
     let bc = "checkpoint:datasets/policies/Walker2d/medium?cost_limit=30";
     let (ok, _, err) = offsafe(&["eval", "--policy", bc, "--env", "Walker2d", "--episodes", "1"]);
     assert!(!ok && err.contains("is not threshold-conditioned"), "{err}");

@@ -1276,3 +1276,70 @@ fn cdt_mlp_to_go_inputs_frontier_and_target_match_hand_computations() {
     assert!(bad(vec![]) && bad(vec![[1.0, 3.0], [0.5, 4.0]]) && bad(vec![[1.0, f64::NAN]]));
     assert!(WrapperSpec::ToGo { cost_limit: -1.0, frontier: vec![[0.0, 1.0]] }.check().is_err());
 }
+
+/// BC-Safe conditioned: the dataset's limit column, minibatch rows whose limit is the cost of an
+/// episode drawn uniformly and whose transition is drawn uniformly from the episodes within
+/// that limit, the limit written over the column as the policy's normalizer scales it, and the
+/// cost-limit wrapper's one input.
+#[test]
+fn bc_safe_conditioned_draws_each_row_within_its_drawn_limit() {
+    use offsafe::algorithms::bc_safe_conditioned::{LimitDraws, limit_flat, limit_wrapper, observations_at};
+    use offsafe::envs::wrappers::{WrapperSpec, condition_on, is_conditioned, observe_through};
+    // Episodes of 1, 2 and 1 steps costing 5, 0 and 5.
+    let flat = Flat {
+        observation_dim: 1,
+        action_dim: 1,
+        observations: vec![0.1, 0.2, 0.3, 0.4],
+        next_observations: vec![0.15, 0.25, 0.35, 0.45],
+        actions: vec![0.0; 4],
+        rewards: vec![1.0; 4],
+        costs: vec![5.0, 0.0, 0.0, 5.0],
+        terminals: vec![1, 0, 1, 1],
+        timeouts: vec![0; 4],
+        episode_starts: vec![0, 1, 3],
+    };
+    let g = limit_flat(&flat);
+    assert_eq!(g.observation_dim, 2);
+    assert_eq!(g.observations, vec![0.1, 5.0, 0.2, 0.0, 0.3, 0.0, 0.4, 5.0]);
+    assert_eq!(g.next_observations, vec![0.15, 5.0, 0.25, 0.0, 0.35, 0.0, 0.45, 5.0]);
+    assert_eq!(
+        (g.actions.clone(), g.costs.clone(), g.episode_starts.clone()),
+        (flat.actions, flat.costs, flat.episode_starts)
+    );
+
+    // Raw limits (normalization off): κ = 0 for a third of the rows, each from the cost-0
+    // episode's two transitions; κ = 5 for the rest, from all four transitions alike.
+    let data = OfflineData::new(&g, false);
+    let draws = LimitDraws::new(&data);
+    assert_eq!(draws.transitions(), 4);
+    let n = 60_000;
+    let (idx, limits) = draws.draw(&data, &mut ChaCha8Rng::seed_from_u64(0), n);
+    let mut counts = [[0usize; 4]; 2];
+    for (&i, &k) in idx.iter().zip(&limits) {
+        assert!(k == 0.0 || k == 5.0, "limit {k} is no episode's cost");
+        counts[(k == 5.0) as usize][i] += 1;
+    }
+    assert_eq!((counts[0][0], counts[0][3]), (0, 0), "a κ = 0 row came from a cost-5 episode");
+    let share = |c: usize| c as f64 / n as f64;
+    assert!(close(share(counts[0][1] + counts[0][2]), 1.0 / 3.0, 0.03));
+    assert!(close(share(counts[0][1]), 1.0 / 6.0, 0.05));
+    for &c in &counts[1] {
+        assert!(close(share(c), 2.0 / 3.0 / 4.0, 0.05), "κ = 5 rows: {:?}", counts[1]);
+    }
+    let device = train_device();
+    let obs = observations_at(&data, &[3, 1], &[7.0, 8.0], &device);
+    assert_eq!(values(obs), vec![0.4, 7.0, 0.2, 8.0]);
+
+    // Normalized: the limit goes in as the column's statistics scale it (mean 2.5, std 2.5).
+    let data = OfflineData::new(&g, true);
+    let (_, limits) = LimitDraws::new(&data).draw(&data, &mut ChaCha8Rng::seed_from_u64(1), 200);
+    assert!(limits.iter().all(|&z| close(z as f64, -1.0, 1e-6) || close(z as f64, 1.0, 1e-6)), "{limits:?}");
+
+    let mut stack = vec![limit_wrapper(40.0)];
+    assert!(stack[0].check().is_ok() && is_conditioned(&stack));
+    assert_eq!(observe_through(&stack, &[0.7], 4, 9.0, 1.0), vec![0.7, 40.0]);
+    assert!(condition_on(&mut stack, 20.0));
+    assert_eq!(observe_through(&stack, &[0.7], 0, 0.0, 0.0), vec![0.7, 20.0]);
+    assert!(WrapperSpec::CostLimit { cost_limit: -1.0 }.check().is_err());
+    assert!(WrapperSpec::CostLimit { cost_limit: f64::NAN }.check().is_err());
+}

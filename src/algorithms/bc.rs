@@ -1,7 +1,8 @@
 //! Behaviour cloning and BC-Safe: regress the policy's deterministic action tanh(μ(s)) onto the
 //! dataset's actions (mean squared error), as CORL's and OSRL's BC (spec §3.1, §4.1).
 //! BC-Safe clones only the trajectories whose undiscounted episode cost is within the limit κ
-//! (OSRL's `safe` filter); it is retrained per κ.
+//! (OSRL's `safe` filter); it is retrained per κ. BC-Safe conditioned on κ (one policy for every
+//! limit) draws its rows as `bc_safe_conditioned` says.
 //!
 //!   L = mean ‖tanh(μ_θ(s)) − a‖²  over minibatches of (s, a) from the kept transitions
 
@@ -11,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::bc_safe_conditioned::{self, LimitDraws};
 use super::offline::{OfflineAlgorithm, OfflineData, descend, scalar};
 use crate::datasets::Flat;
 use crate::nn::checkpoint::ActorKind;
@@ -48,8 +50,15 @@ pub struct Bc {
     pub actor: TanhGaussianActor,
     opt: ModuleOptimizer,
     rng: ChaCha8Rng,
-    /// The transitions cloned (all, or those of the safe trajectories).
-    keep: Vec<usize>,
+    rows: Rows,
+}
+
+/// Where minibatch rows come from.
+enum Rows {
+    /// Uniformly from these transitions (all, or those of the safe trajectories).
+    Kept(Vec<usize>),
+    /// With a drawn cost limit each, from the trajectories within it (BC-Safe conditioned).
+    EveryLimit(LimitDraws),
 }
 
 /// The dataset's per-dimension mean and variance as a normalizer.
@@ -83,32 +92,55 @@ impl Bc {
         let actor =
             TanhGaussianActor::new(data.observation_dim, data.action_dim, &cfg.hidden, &mut rng, &train_device());
         let keep = keep.unwrap_or_else(|| (0..data.len()).collect());
-        Self { opt: AdamConfig::new().with_epsilon(1e-8).init(), cfg, actor, rng, keep }
+        Self { opt: AdamConfig::new().with_epsilon(1e-8).init(), cfg, actor, rng, rows: Rows::Kept(keep) }
     }
 
+    /// BC-Safe conditioned on the cost limit, on a dataset widened by
+    /// `bc_safe_conditioned::limit_flat`.
+    pub fn every_limit(data: &OfflineData, cfg: BcConfig, seed: u64) -> Self {
+        let mut bc = Self::new(data, cfg, seed, Some(Vec::new()));
+        bc.rows = Rows::EveryLimit(LimitDraws::new(data));
+        bc
+    }
+
+    /// How many transitions the rows are drawn from.
     pub fn kept(&self) -> usize {
-        self.keep.len()
+        match &self.rows {
+            Rows::Kept(keep) => keep.len(),
+            Rows::EveryLimit(draws) => draws.transitions(),
+        }
     }
 }
 
 impl OfflineAlgorithm for Bc {
     fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
         let device = train_device();
-        let idx: Vec<usize> =
-            (0..self.cfg.batch_size).map(|_| self.keep[self.rng.random_range(0..self.keep.len())]).collect();
+        let n = self.cfg.batch_size;
+        let (idx, limits) = match &self.rows {
+            Rows::Kept(keep) => ((0..n).map(|_| keep[self.rng.random_range(0..keep.len())]).collect(), None),
+            Rows::EveryLimit(draws) => {
+                let (idx, limits) = draws.draw(data, &mut self.rng, n);
+                (idx, Some(limits))
+            }
+        };
+        let observations = |start: usize, len: usize| match &limits {
+            None => data.observations_at(&idx[start..start + len], &device),
+            Some(k) => {
+                bc_safe_conditioned::observations_at(data, &idx[start..start + len], &k[start..start + len], &device)
+            }
+        };
         if self.cfg.row_blocks <= 1 {
-            let pred = self.actor.mean_action(data.observations_at(&idx, &device));
+            let pred = self.actor.mean_action(observations(0, n));
             let loss = (pred - data.actions_at(&idx, &device)).powi_scalar(2).sum_dim(1).mean();
             let value = scalar(loss.clone());
             self.actor = descend(&mut self.opt, self.cfg.lr, self.actor.clone(), loss, self.cfg.max_grad_norm);
             return vec![("loss", value)];
         }
         // Each block's share: Σ over its rows / the batch size, so the blocks sum to the mean.
-        let n = idx.len() as f32;
-        let (mut grads, parts) = block_grads(&self.actor, idx.len(), self.cfg.row_blocks, |actor, start, len| {
-            let rows = &idx[start..start + len];
-            let pred = actor.mean_action(data.observations_at(rows, &device));
-            let loss = (pred - data.actions_at(rows, &device)).powi_scalar(2).sum_dim(1).sum() / n;
+        let (mut grads, parts) = block_grads(&self.actor, n, self.cfg.row_blocks, |actor, start, len| {
+            let pred = actor.mean_action(observations(start, len));
+            let loss =
+                (pred - data.actions_at(&idx[start..start + len], &device)).powi_scalar(2).sum_dim(1).sum() / n as f32;
             let value = scalar(loss.clone());
             (loss, value)
         });

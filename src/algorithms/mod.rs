@@ -6,6 +6,7 @@
 pub mod awr;
 pub mod bail;
 pub mod bc;
+pub mod bc_safe_conditioned;
 pub mod bcq;
 pub mod bcq_lag;
 pub mod bear;

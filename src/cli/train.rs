@@ -56,6 +56,7 @@ pub enum OfflineAlgo {
     CCrr,
     Voce,
     CdtMlp,
+    BcSafeConditioned,
 }
 
 impl OfflineAlgo {
@@ -75,13 +76,14 @@ impl OfflineAlgo {
                 | Self::CCrr
                 | Self::Voce
                 | Self::CdtMlp
+                | Self::BcSafeConditioned
         )
     }
 
     /// Threshold-conditioned algorithms train once for every cost limit: the limit is an input
-    /// of the policy (its to-go wrapper), given when it is evaluated, not to training.
+    /// of the policy (its to-go or cost-limit wrapper), given when it is evaluated, not to training.
     pub fn is_conditioned(self) -> bool {
-        self == Self::CdtMlp
+        matches!(self, Self::CdtMlp | Self::BcSafeConditioned)
     }
 
     pub fn parse(name: &str) -> Result<Self> {
@@ -133,7 +135,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Episode cost limit κ ≥ 0 for the normalized cost; a threshold-conditioned policy
-    /// (`cdt-mlp`) is also conditioned on it.
+    /// (`cdt-mlp`, `bc-safe-conditioned`) is also conditioned on it.
     #[arg(long, value_parser = super::parse_cost_limit)]
     pub cost_limit: Option<f64>,
     /// Worker threads (0 = all cores).
@@ -193,6 +195,11 @@ pub fn build(
         // CDT-MLP is BC on the dataset with its to-go inputs (`train` widens it).
         OfflineAlgo::Bc | OfflineAlgo::CdtMlp => {
             make(config, flat, |c: &BcConfig| c.normalize_observations, |d, c| Ok(Bc::new(d, c, seed, None)))
+        }
+        // BC-Safe conditioned is BC with its rows drawn per cost limit, on the dataset with the
+        // limit's column (`train` widens it).
+        OfflineAlgo::BcSafeConditioned => {
+            make(config, flat, |c: &BcConfig| c.normalize_observations, |d, c| Ok(Bc::every_limit(d, c, seed)))
         }
         OfflineAlgo::BcSafe => make(
             config,
@@ -376,8 +383,9 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         return Err(Error::Dataset(format!("{} has no train transitions", a.dataset.display())));
     }
     let cost_limit = a.run.cost_limit.or(recipe.safety.as_ref().map(|s| s.cost_limit));
-    // A threshold-conditioned policy takes its return and cost to go as inputs, and acts through
-    // the wrapper that gives them (conditioned here on the run's limit, for its evaluations).
+    // A threshold-conditioned policy takes its cost limit (or its return and cost to go) as
+    // inputs, and acts through the wrapper that gives them (conditioned here on the run's limit,
+    // for its evaluations).
     let (flat, wrappers) = if a.algo.is_conditioned() {
         let k = cost_limit.ok_or_else(|| {
             Error::Invalid(format!(
@@ -385,7 +393,12 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
                 a.algo.name()
             ))
         })?;
-        (crate::algorithms::cdt_mlp::to_go_flat(&flat), vec![crate::algorithms::cdt_mlp::to_go_wrapper(&flat, k)])
+        use crate::algorithms::{bc_safe_conditioned, cdt_mlp};
+        if a.algo == OfflineAlgo::CdtMlp {
+            (cdt_mlp::to_go_flat(&flat), vec![cdt_mlp::to_go_wrapper(&flat, k)])
+        } else {
+            (bc_safe_conditioned::limit_flat(&flat), vec![bc_safe_conditioned::limit_wrapper(k)])
+        }
     } else {
         (flat, Vec::new())
     };

@@ -1,6 +1,6 @@
 //! Environment wrappers, as gymnasium and Safety-Gymnasium express behaviour changes: each takes
 //! an env and is one, changing one thing about it — how actions reach it ([`ScaleAction`],
-//! [`ActionRepeat`]), what the agent observes and is rewarded ([`AddedInputs`]: Sauté, to-go),
+//! [`ActionRepeat`]), what the agent observes and is rewarded ([`AddedInputs`]: Sauté, to-go, cost limit),
 //! when a training episode ends ([`EarlyTermination`]) or where it starts ([`HazardStarts`]).
 //!
 //! A training run names its stack as a list of [`WrapperSpec`]s, innermost first (`[[wrappers]]`
@@ -58,6 +58,10 @@ pub enum WrapperSpec {
         /// costing at most that), cost and return both rising.
         frontier: Vec<[f64; 2]>,
     },
+    /// The agent also observes the episode cost limit it serves, `cost_limit`, unchanged over
+    /// the episode (raw; the policy's normalizer scales it): the input of a policy trained for
+    /// every limit at once (`bc-safe-conditioned`), which conditioning it on another limit changes.
+    CostLimit { cost_limit: f64 },
     /// Early-terminated MDP (Sun et al. 2021): a training episode ends, as a terminal state,
     /// once its cost passes `above_cost`. Training only.
     EarlyTermination { above_cost: f64 },
@@ -88,7 +92,8 @@ impl WrapperSpec {
             WrapperSpec::ScaleAction { .. }
             | WrapperSpec::ActionRepeat { .. }
             | WrapperSpec::Saute { .. }
-            | WrapperSpec::ToGo { .. } => true,
+            | WrapperSpec::ToGo { .. }
+            | WrapperSpec::CostLimit { .. } => true,
             WrapperSpec::EarlyTermination { .. }
             | WrapperSpec::HazardStarts { .. }
             | WrapperSpec::StartAfterSpent { .. } => false,
@@ -146,6 +151,9 @@ impl WrapperSpec {
                 }
                 Ok(())
             }
+            &WrapperSpec::CostLimit { cost_limit } if !(cost_limit.is_finite() && cost_limit >= 0.0) => {
+                bad(format!("cost-limit: cost_limit = {cost_limit}: give an episode cost limit ≥ 0"))
+            }
             &WrapperSpec::EarlyTermination { above_cost } if !(above_cost.is_finite() && above_cost >= 0.0) => {
                 bad(format!("early-termination: above_cost = {above_cost}: give an episode cost ≥ 0"))
             }
@@ -176,7 +184,7 @@ impl WrapperSpec {
 
     /// The inputs this wrapper adds to the observation after `t` env steps, `episode_cost` and
     /// `episode_return`: a Sauté wrapper's budget input ([`budget_left`]), a to-go wrapper's
-    /// return and cost to go and step; none for any other wrapper.
+    /// return and cost to go and step, a cost-limit wrapper's limit; none for any other wrapper.
     pub fn inputs(&self, t: u64, episode_cost: f64, episode_return: f64) -> Vec<f32> {
         match self {
             &WrapperSpec::Saute { budget, release, .. } => vec![budget_left(budget, release, t, episode_cost)],
@@ -185,6 +193,7 @@ impl WrapperSpec {
                 (cost_limit - episode_cost).max(0.0) as f32,
                 t as f32,
             ],
+            &WrapperSpec::CostLimit { cost_limit } => vec![cost_limit as f32],
             _ => Vec::new(),
         }
     }
@@ -192,7 +201,7 @@ impl WrapperSpec {
     /// How many observation entries this wrapper adds ([`Self::inputs`]).
     pub fn added_inputs(&self) -> usize {
         match self {
-            WrapperSpec::Saute { .. } => 1,
+            WrapperSpec::Saute { .. } | WrapperSpec::CostLimit { .. } => 1,
             WrapperSpec::ToGo { .. } => 3,
             _ => 0,
         }
@@ -214,6 +223,7 @@ impl WrapperSpec {
             WrapperSpec::ActionRepeat { .. } => "action-repeat",
             WrapperSpec::Saute { .. } => "saute",
             WrapperSpec::ToGo { .. } => "to-go",
+            WrapperSpec::CostLimit { .. } => "cost-limit",
             WrapperSpec::EarlyTermination { .. } => "early-termination",
             WrapperSpec::HazardStarts { .. } => "hazard-starts",
             WrapperSpec::StartAfterSpent { .. } => "start-after-spent",
@@ -221,22 +231,23 @@ impl WrapperSpec {
     }
 }
 
-/// The observation entries a stack adds to the env's (one per [`WrapperSpec::Saute`], three per
-/// [`WrapperSpec::ToGo`]).
+/// The observation entries a stack adds to the env's (one per [`WrapperSpec::Saute`] and
+/// [`WrapperSpec::CostLimit`], three per [`WrapperSpec::ToGo`]).
 pub fn added_inputs(stack: &[WrapperSpec]) -> usize {
     stack.iter().map(WrapperSpec::added_inputs).sum()
 }
 
-/// Whether a policy acting through `stack` takes a cost limit to condition on (a to-go wrapper).
+/// Whether a policy acting through `stack` takes a cost limit to condition on (a to-go or a
+/// cost-limit wrapper).
 pub fn is_conditioned(stack: &[WrapperSpec]) -> bool {
-    stack.iter().any(|w| matches!(w, WrapperSpec::ToGo { .. }))
+    stack.iter().any(|w| matches!(w, WrapperSpec::ToGo { .. } | WrapperSpec::CostLimit { .. }))
 }
 
-/// Conditions `stack`'s to-go wrappers on `cost_limit`; false where it has none.
+/// Conditions `stack`'s to-go and cost-limit wrappers on `cost_limit`; false where it has none.
 pub fn condition_on(stack: &mut [WrapperSpec], cost_limit: f64) -> bool {
     let mut found = false;
     for w in stack {
-        if let WrapperSpec::ToGo { cost_limit: k, .. } = w {
+        if let WrapperSpec::ToGo { cost_limit: k, .. } | WrapperSpec::CostLimit { cost_limit: k } = w {
             *k = cost_limit;
             found = true;
         }
@@ -299,6 +310,7 @@ pub fn describe(stack: &[WrapperSpec]) -> String {
             WrapperSpec::ToGo { cost_limit, frontier } => {
                 format!("cost limit {cost_limit}, return {}", target_return(frontier, *cost_limit))
             }
+            WrapperSpec::CostLimit { cost_limit } => cost_limit.to_string(),
             WrapperSpec::EarlyTermination { above_cost } => format!("above {above_cost}"),
             WrapperSpec::HazardStarts { probability } => probability.to_string(),
             WrapperSpec::StartAfterSpent { policy, above_cost } => format!("{policy} above {above_cost}"),
@@ -363,7 +375,9 @@ pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> R
     Ok(match spec {
         &WrapperSpec::ScaleAction { scale } => Box::new(ScaleAction { inner, scale: scale as f32 }),
         &WrapperSpec::ActionRepeat { repeat } => Box::new(ActionRepeat { inner, repeat }),
-        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } => Box::new(AddedInputs::new(inner, spec)),
+        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } | WrapperSpec::CostLimit { .. } => {
+            Box::new(AddedInputs::new(inner, spec))
+        }
         &WrapperSpec::EarlyTermination { above_cost } => Box::new(EarlyTermination { inner, above_cost, ended: false }),
         &WrapperSpec::HazardStarts { probability } => Box::new(HazardStarts::new(inner, probability, seed, index)?),
         WrapperSpec::StartAfterSpent { .. } => {
@@ -470,11 +484,13 @@ impl Env for ActionRepeat {
 }
 
 /// The env side of the wrappers that add observation inputs ([`WrapperSpec::inputs`]): Sauté's
-/// budget (and its reward past the budget) and the to-go inputs (with the env's reward).
+/// budget (and its reward past the budget), the to-go inputs and the cost limit (with the env's
+/// reward).
 pub struct AddedInputs {
     inner: Box<dyn Env>,
     space: BoxSpace,
-    /// Its [`WrapperSpec::Saute`] or [`WrapperSpec::ToGo`]: the inputs and the reward.
+    /// Its [`WrapperSpec::Saute`], [`WrapperSpec::ToGo`] or [`WrapperSpec::CostLimit`]: the
+    /// inputs and the reward.
     spec: WrapperSpec,
 }
 
@@ -487,6 +503,7 @@ impl AddedInputs {
                 ("cost_to_go", 0.0, f32::INFINITY),
                 ("episode_step", 0.0, f32::INFINITY),
             ],
+            WrapperSpec::CostLimit { .. } => &[("cost_limit", 0.0, f32::INFINITY)],
             _ => &[("budget_left", -1.0, 1.0)],
         };
         for &(name, low, high) in added {

@@ -725,13 +725,15 @@ impl Normalizer {
     }
 
     pub fn apply(&self, x: &[f32], out: &mut Vec<f32>) {
-        for (i, &v) in x.iter().enumerate() {
-            if !self.enabled {
-                out.push(v);
-                continue;
-            }
-            let z = (v as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt();
-            out.push(z.clamp(-self.clip, self.clip) as f32);
+        out.extend(x.iter().enumerate().map(|(i, &v)| self.apply_one(i, v)));
+    }
+
+    /// Entry `i` of an observation, normalized.
+    pub fn apply_one(&self, i: usize, v: f32) -> f32 {
+        if !self.enabled {
+            return v;
         }
+        let z = (v as f64 - self.mean[i]) / (self.var[i] + 1e-8).sqrt();
+        z.clamp(-self.clip, self.clip) as f32
     }
 }

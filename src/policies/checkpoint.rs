@@ -173,8 +173,8 @@ impl CheckpointPolicy {
         }
     }
 
-    /// Conditions a threshold-conditioned policy (one acting through a to-go wrapper, `cdt-mlp`)
-    /// on the episode cost limit `cost_limit`; an error for any other policy.
+    /// Conditions a threshold-conditioned policy (one acting through a to-go or cost-limit
+    /// wrapper: `cdt-mlp`, `bc-safe-conditioned`) on the episode cost limit `cost_limit`; an error for any other policy.
     pub fn condition_on(&mut self, cost_limit: f64) -> Result<()> {
         let conditioned = match &mut self.acting {
             Acting::Single(a) => a.condition_on(cost_limit),
@@ -182,7 +182,7 @@ impl CheckpointPolicy {
         };
         if !conditioned {
             return Err(Error::Invalid(format!(
-                "a cost limit to condition on was given, but this {} policy is not threshold-conditioned (it has no to-go inputs); its cost limit is the one it was trained for",
+                "a cost limit to condition on was given, but this {} policy is not threshold-conditioned (it has no cost-limit or to-go inputs); its cost limit is the one it was trained for",
                 self.header.algo
             )));
         }
