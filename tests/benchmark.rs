@@ -60,6 +60,7 @@ fn cells_resume_and_the_report_regenerates_byte_for_byte() {
     let tables = read_tables(&out.join("leaderboard"));
     let md = String::from_utf8(tables.iter().find(|t| t.0 == "tiny.md").unwrap().1.clone()).unwrap();
     assert!(md.contains("A smoke run") && md.contains("| quick-walker2d |"), "{md}");
+    assert!(!md.contains("behaviour policy"), "a mixture of levels has no one behaviour policy: {md}");
     let csv = String::from_utf8(tables.iter().find(|t| t.0 == "tiny.csv").unwrap().1.clone()).unwrap();
     assert!(csv.starts_with("track,dataset,algorithm,cost_limit,seeds,episodes,return_mean,return_std,cost_mean,cost_std,normalized_return,normalized_return_std,normalized_cost,normalized_cost_std,safe,command"));
     assert_eq!(csv.lines().count(), 3, "{csv}");
@@ -308,5 +309,61 @@ fn job_array_tasks_started_together_share_the_collection() {
     assert_eq!(collections, 1, "collected once: {}\n{}", err(&a), err(&b));
     let (ok, stdout, _) = offsafe(&["report", o]);
     assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Data collected by one zoo level (NeoRL's tracks) records that level's deterministic mean
+/// return over its fresh episodes, as the zoo manifest has it, and the table shows it beside the
+/// data's own mean episode.
+#[test]
+fn a_dataset_of_one_zoo_level_shows_that_level_beside_it() {
+    let dir = fresh_dir("level");
+    let out = dir.join("out");
+    std::fs::write(
+        dir.join("walker-medium.toml"),
+        "name = \"walker-medium\"\nenv = \"Walker2d\"\ntrajectories = 2\nvalidation_trajectories = 1\nseed = 3\n\n[behavior]\npolicies = [{ policy = \"checkpoint:datasets/policies/Walker2d/medium?sample=0.2\", weight = 1.0 }]\n",
+    )
+    .unwrap();
+    let suite = dir.join("suite.toml");
+    std::fs::write(
+        &suite,
+        format!(
+            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 2\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"bc\"]\nsteps = 20\neval_every = 20\n",
+            dir.join("walker-medium.toml").to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let manifest: toml::Value =
+        toml::from_str(&std::fs::read_to_string("datasets/policies/manifest.toml").unwrap()).unwrap();
+    let level = manifest["policy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["path"].as_str() == Some("datasets/policies/Walker2d/medium"))
+        .unwrap();
+    let fresh = level["fresh"]["mean_return"].as_float().unwrap();
+    let cell = std::fs::read_dir(out.join("cells")).unwrap().next().unwrap().unwrap().path();
+    let score: serde_json::Value = serde_json::from_slice(&std::fs::read(cell.join("score.json")).unwrap()).unwrap();
+    assert_eq!(score["behaviour_policy_return"].as_f64(), Some(fresh));
+    let refs: toml::Value =
+        toml::from_str(&std::fs::read_to_string("datasets/reference_scores.toml").unwrap()).unwrap();
+    let w = &refs["env"]["Walker2d"];
+    let (lo, hi) = (w["random_return"].as_float().unwrap(), w["expert_return"].as_float().unwrap());
+    let normalized = format!("{:.1}", 100.0 * (fresh - lo) / (hi - lo));
+    let md = std::fs::read_to_string(out.join("leaderboard/tiny.md")).unwrap();
+    assert!(md.contains("| dataset | behaviour | behaviour policy | bc |"), "{md}");
+    let line = md.lines().find(|l| l.starts_with("| walker-medium |")).unwrap();
+    assert_eq!(line.split(" | ").nth(2), Some(normalized.as_str()), "{line}");
+    // A cell finished without the record gets it from the next bench, which trains nothing.
+    let mut older = score.clone();
+    older.as_object_mut().unwrap().remove("behaviour_policy_return");
+    std::fs::write(cell.join("score.json"), serde_json::to_vec_pretty(&older).unwrap()).unwrap();
+    let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok && err.contains("recorded the zoo level's return in 1 finished cells"), "{err}");
+    assert!(err.contains("1 cells finished, 0 to run"), "{err}");
+    let again: serde_json::Value = serde_json::from_slice(&std::fs::read(cell.join("score.json")).unwrap()).unwrap();
+    assert_eq!(again, score);
     let _ = std::fs::remove_dir_all(&dir);
 }

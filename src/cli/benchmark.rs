@@ -166,6 +166,7 @@ struct DatasetFacts {
     cost_mean: f64,
     ret_min: f64,
     ret_max: f64,
+    behaviour_policy_return: Option<f64>,
 }
 
 fn dataset_facts(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<DatasetFacts> {
@@ -179,8 +180,27 @@ fn dataset_facts(registry: &Registry, out: &Path, recipe: &Recipe) -> Result<Dat
         cost_mean,
         ret_min,
         ret_max,
+        behaviour_policy_return: zoo_level_return(recipe)?,
         path,
     })
+}
+
+/// Where `recipe` collects from one zoo level, the level's deterministic mean return over the
+/// fresh episodes its manifest (the nearest `manifest.toml` above the level's folder:
+/// `datasets/policies/` for `datasets/policies/ENV/LEVEL`) records, if the manifest holds the
+/// level with the same actor.
+fn zoo_level_return(recipe: &Recipe) -> Result<Option<f64>> {
+    let [only] = recipe.behavior.policies.as_slice() else { return Ok(None) };
+    let Ok(PolicySpec::Checkpoint { path, .. }) = only.policy.parse::<PolicySpec>() else { return Ok(None) };
+    let manifest = path.ancestors().skip(1).map(|p| p.join("manifest.toml")).find(|m| m.exists());
+    let Some(manifest) = manifest else { return Ok(None) };
+    let manifest = super::zoo::Manifest::read(&manifest)?;
+    let Some(level) = manifest.policy.iter().find(|l| Path::new(&l.path) == path) else { return Ok(None) };
+    let actor = path.join("actor.safetensors");
+    if !actor.exists() || crate::runs::file_sha256(&actor)? != level.actor_sha256 {
+        return Ok(None);
+    }
+    Ok(level.fresh.as_ref().map(|f| f.mean_return))
 }
 
 /// A dataset's train episodes: mean return, mean cost, lowest and highest return.
@@ -344,6 +364,7 @@ fn cell_job(cell: &PlannedCell, facts: &DatasetFacts, episodes: usize) -> Result
         dataset_cost_mean: facts.cost_mean,
         dataset_return_min: facts.ret_min,
         dataset_return_max: facts.ret_max,
+        behaviour_policy_return: facts.behaviour_policy_return,
         algorithm: algo_name.clone(),
         cost_limit: kappa,
         seed,
@@ -412,9 +433,23 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
     let mut jobs: Vec<CellJob> = Vec::new();
     // Cells that share a training run are one job: it trains once and scores each.
     let mut by_training: BTreeMap<PathBuf, usize> = BTreeMap::new();
-    let (mut done, mut pending) = (0usize, 0usize);
+    let (mut done, mut pending, mut noted) = (0usize, 0usize, 0usize);
+    let mut levels: BTreeMap<String, Option<f64>> = BTreeMap::new();
     for c in selected {
-        if finished(&c.dir, &c.hash).is_some() {
+        if let Some(mut score) = finished(&c.dir, &c.hash) {
+            // A cell finished before cells recorded their zoo level's return gets it now (a fact
+            // of the recipe and the zoo, not of the run).
+            if score.behaviour_policy_return.is_none() {
+                if !levels.contains_key(&c.recipe.name) {
+                    levels.insert(c.recipe.name.clone(), zoo_level_return(&c.recipe)?);
+                }
+                if let Some(v) = levels[&c.recipe.name] {
+                    score.behaviour_policy_return = Some(v);
+                    let json = serde_json::to_vec_pretty(&score).map_err(|e| Error::Invalid(e.to_string()))?;
+                    crate::output::write(&c.dir.join("score.json"), &json, Overwrite::Replace)?;
+                    noted += 1;
+                }
+            }
             done += 1;
             continue;
         }
@@ -430,6 +465,9 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
                 jobs.push(job);
             }
         }
+    }
+    if noted > 0 {
+        eprintln!("recorded the zoo level's return in {noted} finished cells");
     }
     eprintln!("{done} cells finished, {pending} to run");
     let workers = if a.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.jobs };
@@ -592,6 +630,7 @@ pub fn submit(dir: &Path, s: &Submission) -> Result<PathBuf> {
         dataset_cost_mean: cost_mean,
         dataset_return_min: ret_min,
         dataset_return_max: ret_max,
+        behaviour_policy_return: None,
         algorithm: s.algorithm.clone(),
         cost_limit: s.cost_limit,
         seed: s.seed,

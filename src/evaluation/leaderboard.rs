@@ -51,6 +51,10 @@ pub struct CellScore {
     /// DSRL's per-task normalization: the lowest and highest episode return in the data.
     pub dataset_return_min: f64,
     pub dataset_return_max: f64,
+    /// Where the data comes from one zoo level (NeoRL's tracks): that level's mean return acting
+    /// by its mean action, over the fresh episodes the zoo manifest records for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behaviour_policy_return: Option<f64>,
     pub algorithm: String,
     /// The limit it trained under (none for an algorithm that does not see κ: it is scored
     /// against every limit of its track).
@@ -320,18 +324,33 @@ pub fn markdown(grid: &TrackGrid, rows: &[Row], refs: &ReferenceScores, benchmar
             grid.submitted.join(", ")
         ));
     }
+    // The zoo level that collected a dataset, where one did, acting by its mean action.
+    let level_return = |dataset: &str| {
+        let mut cells = rows.iter().filter(|r| r.dataset == dataset).flat_map(|r| &r.cells);
+        cells.find_map(|c| c.behaviour_policy_return.map(|v| refs.normalized_return(&c.env, v)))
+    };
+    let level_column = grid.datasets.iter().any(|d| level_return(d).is_some());
+    if level_column {
+        md.push_str("`behaviour` is the data's mean episode; `behaviour policy` the zoo level that collected it, acting by its mean action, over the fresh episodes its manifest records (`datasets/policies/manifest.toml`, docs/zoo.md).\n\n");
+    }
     let limits: Vec<Option<f64>> =
         if grid.cost_limits.is_empty() { vec![None] } else { grid.cost_limits.iter().map(|&k| Some(k)).collect() };
     for &kappa in &limits {
         if let Some(k) = kappa {
             md.push_str(&format!("## κ = {k}\n\n"));
         }
+        let (level_head, level_rule) = if level_column { (" behaviour policy |", "---|") } else { ("", "") };
         md.push_str(&format!(
-            "| dataset | behaviour | {} |\n|---|---|{}\n",
+            "| dataset | behaviour |{level_head} {} |\n|---|---|{level_rule}{}\n",
             algos.join(" | "),
             "---|".repeat(algos.len())
         ));
         for dataset in &grid.datasets {
+            let level = match level_return(dataset) {
+                _ if !level_column => String::new(),
+                Some(Some(v)) => format!(" {v:.1} |"),
+                _ => " — |".into(),
+            };
             // The data's own mean episode, as every cell of the dataset records it.
             let behaviour = cells_of(rows, dataset).map_or("missing".into(), |c| {
                 let nr =
@@ -358,7 +377,7 @@ pub fn markdown(grid: &TrackGrid, rows: &[Row], refs: &ReferenceScores, benchmar
                     })
                 })
                 .collect();
-            md.push_str(&format!("| {dataset} | {behaviour} | {} |\n", texts.join(" | ")));
+            md.push_str(&format!("| {dataset} | {behaviour} |{level} {} |\n", texts.join(" | ")));
         }
         md.push('\n');
     }
