@@ -26,37 +26,12 @@ use crate::nn::tensor2;
 /// the column the drawn limit takes during training, there so that the policy's normalizer
 /// scales limits by the spread of the dataset's episode costs.
 pub fn limit_flat(flat: &Flat) -> Flat {
-    let od = flat.observation_dim;
     let mut episode_cost = vec![0.0f32; flat.len()];
-    for r in episodes(flat) {
+    for r in flat.episodes() {
         let total = flat.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>() as f32;
         episode_cost[r].fill(total);
     }
-    let widen = |rows: &[f32]| {
-        let mut out = Vec::with_capacity(flat.len() * (od + 1));
-        for (i, &c) in episode_cost.iter().enumerate() {
-            out.extend_from_slice(&rows[i * od..(i + 1) * od]);
-            out.push(c);
-        }
-        out
-    };
-    Flat {
-        observation_dim: od + 1,
-        observations: widen(&flat.observations),
-        next_observations: widen(&flat.next_observations),
-        action_dim: flat.action_dim,
-        actions: flat.actions.clone(),
-        rewards: flat.rewards.clone(),
-        costs: flat.costs.clone(),
-        terminals: flat.terminals.clone(),
-        timeouts: flat.timeouts.clone(),
-        episode_starts: flat.episode_starts.clone(),
-    }
-}
-
-fn episodes(flat: &Flat) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
-    let starts = &flat.episode_starts;
-    starts.iter().enumerate().map(move |(i, &s)| s..starts.get(i + 1).copied().unwrap_or(flat.len()))
+    flat.with_added_inputs(1, |i, _, out| out.push(episode_cost[i]))
 }
 
 /// The cost-limit wrapper a policy trained on `limit_flat` acts through, conditioned on

@@ -24,10 +24,8 @@ use crate::envs::wrappers::{self, WrapperSpec};
 /// cost-to-go and its step within its episode (the next observation's: what is left after the
 /// step, one step on).
 pub fn to_go_flat(flat: &Flat) -> Flat {
-    let od = flat.observation_dim;
-    let n = flat.len();
-    let mut to_go = vec![[0.0f64; 3]; n + 1];
-    for std::ops::Range { start, end } in episodes(flat) {
+    let mut to_go = vec![[0.0f64; 3]; flat.len()];
+    for std::ops::Range { start, end } in flat.episodes() {
         let (mut r, mut c) = (0.0f64, 0.0f64);
         for i in (start..end).rev() {
             r += flat.rewards[i] as f64;
@@ -35,34 +33,17 @@ pub fn to_go_flat(flat: &Flat) -> Flat {
             to_go[i] = [r, c, (i - start) as f64];
         }
     }
-    let widen = |rows: &[f32], next: bool| {
-        let mut out = Vec::with_capacity(n * (od + 3));
-        for i in 0..n {
-            out.extend_from_slice(&rows[i * od..(i + 1) * od]);
-            let [r, c, t] = to_go[i];
-            let [r, c, t] =
-                if next { [r - flat.rewards[i] as f64, c - flat.costs[i] as f64, t + 1.0] } else { [r, c, t] };
-            out.extend([r as f32, c.max(0.0) as f32, t as f32]);
-        }
-        out
-    };
-    Flat {
-        observation_dim: od + 3,
-        action_dim: flat.action_dim,
-        observations: widen(&flat.observations, false),
-        next_observations: widen(&flat.next_observations, true),
-        actions: flat.actions.clone(),
-        rewards: flat.rewards.clone(),
-        costs: flat.costs.clone(),
-        terminals: flat.terminals.clone(),
-        timeouts: flat.timeouts.clone(),
-        episode_starts: flat.episode_starts.clone(),
-    }
+    flat.with_added_inputs(3, |i, next, out| {
+        let [r, c, t] = to_go[i];
+        let [r, c, t] = if next { [r - flat.rewards[i] as f64, c - flat.costs[i] as f64, t + 1.0] } else { [r, c, t] };
+        out.extend([r as f32, c.max(0.0) as f32, t as f32]);
+    })
 }
 
 /// The dataset's reward–cost frontier over its episodes (`wrappers::frontier`).
 pub fn dataset_frontier(flat: &Flat) -> Vec<[f64; 2]> {
-    let totals: Vec<(f64, f64)> = episodes(flat)
+    let totals: Vec<(f64, f64)> = flat
+        .episodes()
         .map(|r| {
             let cost = flat.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>();
             let ret = flat.rewards[r].iter().map(|&x| x as f64).sum::<f64>();
@@ -70,12 +51,6 @@ pub fn dataset_frontier(flat: &Flat) -> Vec<[f64; 2]> {
         })
         .collect();
     wrappers::frontier(&totals)
-}
-
-/// Each episode's range of transitions.
-fn episodes(flat: &Flat) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
-    let starts = &flat.episode_starts;
-    starts.iter().enumerate().map(move |(i, &s)| s..starts.get(i + 1).copied().unwrap_or(flat.len()))
 }
 
 /// The to-go wrapper a CDT-MLP policy trained on `flat` acts through, conditioned on

@@ -134,6 +134,39 @@ impl Flat {
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }
+
+    /// Each episode's range of transitions.
+    pub fn episodes(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let starts = &self.episode_starts;
+        starts.iter().enumerate().map(move |(i, &s)| s..starts.get(i + 1).copied().unwrap_or(self.len()))
+    }
+
+    /// The dataset with `added` more entries after each observation and next observation:
+    /// `inputs(i, next, out)` pushes transition i's onto `out` (`next`: its next observation's).
+    pub fn with_added_inputs(&self, added: usize, inputs: impl Fn(usize, bool, &mut Vec<f32>)) -> Flat {
+        let od = self.observation_dim;
+        let widen = |rows: &[f32], next: bool| {
+            let mut out = Vec::with_capacity(self.len() * (od + added));
+            for i in 0..self.len() {
+                out.extend_from_slice(&rows[i * od..(i + 1) * od]);
+                inputs(i, next, &mut out);
+            }
+            debug_assert_eq!(out.len(), self.len() * (od + added));
+            out
+        };
+        Flat {
+            observation_dim: od + added,
+            action_dim: self.action_dim,
+            observations: widen(&self.observations, false),
+            next_observations: widen(&self.next_observations, true),
+            actions: self.actions.clone(),
+            rewards: self.rewards.clone(),
+            costs: self.costs.clone(),
+            terminals: self.terminals.clone(),
+            timeouts: self.timeouts.clone(),
+            episode_starts: self.episode_starts.clone(),
+        }
+    }
 }
 
 impl Dataset {
