@@ -349,6 +349,7 @@ pub fn markdown(grid: &TrackGrid, rows: &[Row], refs: &ReferenceScores, benchmar
             let level = match level_return(dataset) {
                 _ if !level_column => String::new(),
                 Some(Some(v)) => format!(" {v:.1} |"),
+                None if cells_of(rows, dataset).is_none() => " missing |".into(),
                 _ => " — |".into(),
             };
             // The data's own mean episode, as every cell of the dataset records it.
