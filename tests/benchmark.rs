@@ -251,7 +251,8 @@ fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(err.contains("0 cells finished, 6 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
-    let trained: Vec<PathBuf> = std::fs::read_dir(out.join("trained")).unwrap().map(|e| e.unwrap().path()).collect();
+    let trained: Vec<PathBuf> =
+        std::fs::read_dir(out.join("trained")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
     assert_eq!(trained.len(), 2, "one training run for the three limits, per algorithm");
     for t in &trained {
         let header = std::fs::read_to_string(t.join("final").join("policy.json")).unwrap();
@@ -307,6 +308,36 @@ fn job_array_tasks_started_together_share_the_collection() {
     assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
     let collections = [&a, &b].iter().map(|o| err(o).matches("collecting quick-walker2d").count()).sum::<usize>();
     assert_eq!(collections, 1, "collected once: {}\n{}", err(&a), err(&b));
+    let (ok, stdout, _) = offsafe(&["report", o]);
+    assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Two whole benches started at once on one folder share the grid: each cell is trained and
+/// scored once, the other bench skipping what its twin holds or has finished.
+#[test]
+fn two_benches_on_one_folder_train_each_cell_once() {
+    let dir = fresh_dir("twins");
+    let out = dir.join("out");
+    let suite = smoke_file(&dir, 300);
+    let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
+    let spawn = || {
+        Command::new(env!("CARGO_BIN_EXE_offsafe"))
+            .args(["bench", "--suite", s, "--out", o, "--jobs", "1"])
+            .output()
+            .unwrap()
+    };
+    let (a, b) = std::thread::scope(|scope| {
+        let a = scope.spawn(spawn);
+        let b = scope.spawn(spawn);
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    let err = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
+    let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
+    assert_eq!(log.matches("scored: ").count(), 2, "each of the 2 cells scored once: {log}");
+    let skipped = [&a, &b].iter().map(|o| err(o).matches("skipping").count()).sum::<usize>();
+    assert!(skipped >= 1, "{}\n{}", err(&a), err(&b));
     let (ok, stdout, _) = offsafe(&["report", o]);
     assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);

@@ -671,9 +671,20 @@ fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) 
             s.seed,
             job.dir.display()
         );
+        // Another bench on this folder (a second worker started by hand, a job array's task)
+        // may hold the job or have finished it since this one planned.
+        let claim = match claim_job(job) {
+            Ok(Some(claim)) => claim,
+            Ok(None) => {
+                eprintln!("[{}/{}] skipping {what}: another bench holds it or has finished it", i + 1, jobs.len());
+                return Ok(());
+            }
+            Err(e) => return Err(e),
+        };
         eprintln!("[{}/{}] {what}", i + 1, jobs.len());
         let start = std::time::Instant::now();
         let result = run_cell(registry, job);
+        drop(claim);
         let outcome = match &result {
             Ok(()) => "scored".to_string(),
             Err(e) => format!("FAILED ({e})"),
@@ -690,6 +701,34 @@ fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) 
         Some((i, e)) => Err(Error::Invalid(format!("cell {} failed: {e}", jobs[i].dir.display()))),
         None => Ok(()),
     }
+}
+
+/// An exclusive lock on the job's training run (`.<run>.running` beside its folder), held while
+/// it trains and scores; None when another process holds it or every cell of the job is
+/// finished. The OS releases it if the process dies, so an interrupted job is taken up again.
+fn claim_job(job: &CellJob) -> Result<Option<std::fs::File>> {
+    let run = &job.args.run.out;
+    let path =
+        run.with_file_name(format!(".{}.running", run.file_name().map_or("run".into(), |n| n.to_string_lossy())));
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
+    }
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| Error::Write { path: path.display().to_string(), source: e })?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(Error::Write { path: path.display().to_string(), source: e });
+        }
+    }
+    let every = std::iter::once((&job.dir, &job.score)).chain(job.also.iter().map(|(d, s)| (d, s)));
+    let done = every.into_iter().all(|(dir, s)| finished(dir, &s.cell).is_some());
+    Ok((!done).then_some(file))
 }
 
 /// Trains one cell (a shared training run only if it has not finished) and scores its final
