@@ -321,12 +321,7 @@ pub(super) fn collected(registry: &Registry, out: &Path, recipe: &Recipe) -> Res
     std::fs::create_dir_all(&dir).map_err(|e| Error::Write { path: dir.display().to_string(), source: e })?;
     let lock_path = dir.join(format!(".{}.collecting", recipe.name));
     crate::output::check_target(&lock_path, crate::output::Overwrite::Replace)?;
-    let lock = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&lock_path)
-        .map_err(|e| Error::Write { path: lock_path.display().to_string(), source: e })?;
+    let lock = lock_file(&lock_path)?;
     lock.lock().map_err(|e| Error::Write { path: lock_path.display().to_string(), source: e })?;
     if let Some(d) = ready(&path) {
         return Ok((path, d));
@@ -336,6 +331,16 @@ pub(super) fn collected(registry: &Registry, out: &Path, recipe: &Recipe) -> Res
     datasets::write_atomic(&path, &c.to_bytes()?)?;
     let d = Dataset::read(&path)?;
     Ok((path, d))
+}
+
+/// A file that only carries an OS lock (its contents stay empty), opened or made.
+pub(super) fn lock_file(path: &Path) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(path)
+        .map_err(|e| Error::Write { path: path.display().to_string(), source: e })
 }
 
 /// `bench.log`, opened to append a line per run (made with its folder if need be).
