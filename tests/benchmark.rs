@@ -29,6 +29,20 @@ fn smoke_file(dir: &Path, steps: u64) -> PathBuf {
     p
 }
 
+/// Two offsafe commands started together; their outputs.
+fn at_once(a: &[&str], b: &[&str]) -> (std::process::Output, std::process::Output) {
+    let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_offsafe")).args(args).output().unwrap();
+    std::thread::scope(|scope| {
+        let a = scope.spawn(|| run(a));
+        let b = scope.spawn(|| run(b));
+        (a.join().unwrap(), b.join().unwrap())
+    })
+}
+
+fn err(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
 fn read_tables(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = ["tiny.md", "tiny.csv", "tiny.svg"]
         .iter()
@@ -293,18 +307,10 @@ fn job_array_tasks_started_together_share_the_collection() {
     let out = dir.join("out");
     let suite = smoke_file(&dir, 50);
     let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
-    let spawn = |cell: &str| {
-        Command::new(env!("CARGO_BIN_EXE_offsafe"))
-            .args(["bench", "--suite", s, "--out", o, "--cell", cell, "--jobs", "1"])
-            .output()
-            .unwrap()
-    };
-    let (a, b) = std::thread::scope(|scope| {
-        let a = scope.spawn(|| spawn("0"));
-        let b = scope.spawn(|| spawn("1"));
-        (a.join().unwrap(), b.join().unwrap())
-    });
-    let err = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    let (a, b) = at_once(
+        &["bench", "--suite", s, "--out", o, "--cell", "0", "--jobs", "1"],
+        &["bench", "--suite", s, "--out", o, "--cell", "1", "--jobs", "1"],
+    );
     assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
     let collections = [&a, &b].iter().map(|o| err(o).matches("collecting quick-walker2d").count()).sum::<usize>();
     assert_eq!(collections, 1, "collected once: {}\n{}", err(&a), err(&b));
@@ -321,18 +327,8 @@ fn two_benches_on_one_folder_train_each_cell_once() {
     let out = dir.join("out");
     let suite = smoke_file(&dir, 300);
     let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
-    let spawn = || {
-        Command::new(env!("CARGO_BIN_EXE_offsafe"))
-            .args(["bench", "--suite", s, "--out", o, "--jobs", "1"])
-            .output()
-            .unwrap()
-    };
-    let (a, b) = std::thread::scope(|scope| {
-        let a = scope.spawn(spawn);
-        let b = scope.spawn(spawn);
-        (a.join().unwrap(), b.join().unwrap())
-    });
-    let err = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).to_string();
+    let both = ["bench", "--suite", s, "--out", o, "--jobs", "1"];
+    let (a, b) = at_once(&both, &both);
     assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
     let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
     assert_eq!(log.matches("scored: ").count(), 2, "each of the 2 cells scored once: {log}");

@@ -1313,7 +1313,7 @@ fn bc_safe_conditioned_draws_each_row_within_its_drawn_limit() {
     let draws = LimitDraws::new(&data);
     assert_eq!(draws.transitions(), 4);
     let n = 60_000;
-    let (idx, limits) = draws.draw(&data, &mut ChaCha8Rng::seed_from_u64(0), n);
+    let (idx, limits) = draws.draw(&mut ChaCha8Rng::seed_from_u64(0), n);
     let mut counts = [[0usize; 4]; 2];
     for (&i, &k) in idx.iter().zip(&limits) {
         assert!(k == 0.0 || k == 5.0, "limit {k} is no episode's cost");
@@ -1332,7 +1332,7 @@ fn bc_safe_conditioned_draws_each_row_within_its_drawn_limit() {
 
     // Normalized: the limit goes in as the column's statistics scale it (mean 2.5, std 2.5).
     let data = OfflineData::new(&g, true);
-    let (_, limits) = LimitDraws::new(&data).draw(&data, &mut ChaCha8Rng::seed_from_u64(1), 200);
+    let (_, limits) = LimitDraws::new(&data).draw(&mut ChaCha8Rng::seed_from_u64(1), 200);
     assert!(limits.iter().all(|&z| close(z as f64, -1.0, 1e-6) || close(z as f64, 1.0, 1e-6)), "{limits:?}");
 
     let mut stack = vec![limit_wrapper(40.0)];

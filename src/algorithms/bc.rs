@@ -78,29 +78,28 @@ pub fn dataset_normalizer(flat: &Flat) -> Normalizer {
 
 /// Transition indices of the episodes whose total cost is at most `limit` (BC-Safe's filter).
 pub fn safe_transitions(data: &OfflineData, limit: f64) -> Vec<usize> {
-    data.episodes()
-        .filter(|r| data.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>() <= limit)
-        .flatten()
-        .collect()
+    data.episodes().filter(|r| crate::datasets::total(&data.costs[r.clone()]) <= limit).flatten().collect()
 }
 
 impl Bc {
     /// `keep`: the transitions to clone (None: all of them); the caller makes sure it is not
     /// empty (a BC-Safe run with no trajectory within κ is an error it reports).
     pub fn new(data: &OfflineData, cfg: BcConfig, seed: u64, keep: Option<Vec<usize>>) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let actor =
-            TanhGaussianActor::new(data.observation_dim, data.action_dim, &cfg.hidden, &mut rng, &train_device());
         let keep = keep.unwrap_or_else(|| (0..data.len()).collect());
-        Self { opt: AdamConfig::new().with_epsilon(1e-8).init(), cfg, actor, rng, rows: Rows::Kept(keep) }
+        Self::with_rows(data, cfg, seed, Rows::Kept(keep))
     }
 
     /// BC-Safe conditioned on the cost limit, on a dataset widened by
     /// `bc_safe_conditioned::limit_flat`.
     pub fn every_limit(data: &OfflineData, cfg: BcConfig, seed: u64) -> Self {
-        let mut bc = Self::new(data, cfg, seed, Some(Vec::new()));
-        bc.rows = Rows::EveryLimit(LimitDraws::new(data));
-        bc
+        Self::with_rows(data, cfg, seed, Rows::EveryLimit(LimitDraws::new(data)))
+    }
+
+    fn with_rows(data: &OfflineData, cfg: BcConfig, seed: u64, rows: Rows) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let actor =
+            TanhGaussianActor::new(data.observation_dim, data.action_dim, &cfg.hidden, &mut rng, &train_device());
+        Self { opt: AdamConfig::new().with_epsilon(1e-8).init(), cfg, actor, rng, rows }
     }
 
     /// How many transitions the rows are drawn from.
@@ -119,7 +118,7 @@ impl OfflineAlgorithm for Bc {
         let (idx, limits) = match &self.rows {
             Rows::Kept(keep) => ((0..n).map(|_| keep[self.rng.random_range(0..keep.len())]).collect(), None),
             Rows::EveryLimit(draws) => {
-                let (idx, limits) = draws.draw(data, &mut self.rng, n);
+                let (idx, limits) = draws.draw(&mut self.rng, n);
                 (idx, Some(limits))
             }
         };

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Tensor};
 use rand::Rng;
 
 use super::offline::OfflineData;
-use crate::datasets::Flat;
+use crate::datasets::{Flat, total};
 use crate::envs::wrappers::WrapperSpec;
 use crate::nn::tensor2;
 
@@ -28,8 +28,8 @@ use crate::nn::tensor2;
 pub fn limit_flat(flat: &Flat) -> Flat {
     let mut episode_cost = vec![0.0f32; flat.len()];
     for r in flat.episodes() {
-        let total = flat.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>() as f32;
-        episode_cost[r].fill(total);
+        let cost = total(&flat.costs[r.clone()]) as f32;
+        episode_cost[r].fill(cost);
     }
     flat.with_added_inputs(1, |i, _, out| out.push(episode_cost[i]))
 }
@@ -42,8 +42,8 @@ pub fn limit_wrapper(cost_limit: f64) -> WrapperSpec {
 
 /// Draws minibatch rows as the module comment says.
 pub struct LimitDraws {
-    /// Episode totals, rising.
-    costs: Vec<f64>,
+    /// Episode totals, rising, normalized as the policy sees its limit input.
+    limits: Vec<f32>,
     /// Transition indices, episode by episode in order of rising cost.
     transitions: Vec<usize>,
     /// For the e-th cheapest episode: how many of `transitions` belong to episodes costing at
@@ -54,7 +54,7 @@ pub struct LimitDraws {
 impl LimitDraws {
     pub fn new(data: &OfflineData) -> Self {
         let mut totals: Vec<(f64, std::ops::Range<usize>)> =
-            data.episodes().map(|r| (data.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>(), r)).collect();
+            data.episodes().map(|r| (total(&data.costs[r.clone()]), r)).collect();
         totals.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.start.cmp(&b.1.start)));
         let costs: Vec<f64> = totals.iter().map(|t| t.0).collect();
         let mut transitions = Vec::with_capacity(data.len());
@@ -64,7 +64,9 @@ impl LimitDraws {
             ends.push(transitions.len());
         }
         let within = costs.iter().map(|&c| ends[costs.partition_point(|&x| x <= c) - 1]).collect();
-        Self { costs, transitions, within }
+        let column = data.observation_dim - 1;
+        let limits = costs.iter().map(|&c| data.normalizer.apply_one(column, c as f32)).collect();
+        Self { limits, transitions, within }
     }
 
     /// How many transitions the rows are drawn from (every one of the dataset's).
@@ -73,13 +75,11 @@ impl LimitDraws {
     }
 
     /// `n` rows: transition indices and each row's limit, normalized as the policy sees it.
-    pub fn draw(&self, data: &OfflineData, rng: &mut impl Rng, n: usize) -> (Vec<usize>, Vec<f32>) {
-        let column = data.observation_dim - 1;
+    pub fn draw(&self, rng: &mut impl Rng, n: usize) -> (Vec<usize>, Vec<f32>) {
         (0..n)
             .map(|_| {
-                let e = rng.random_range(0..self.costs.len());
-                let i = self.transitions[rng.random_range(0..self.within[e])];
-                (i, data.normalizer.apply_one(column, self.costs[e] as f32))
+                let e = rng.random_range(0..self.limits.len());
+                (self.transitions[rng.random_range(0..self.within[e])], self.limits[e])
             })
             .unzip()
     }

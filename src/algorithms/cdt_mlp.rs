@@ -17,7 +17,7 @@
 //!
 //!   L = mean ‖tanh(μ_θ(s, R_t, C_t, t)) − a‖²,  R_t = Σ_{k≥t} r_k,  C_t = Σ_{k≥t} c_k
 
-use crate::datasets::Flat;
+use crate::datasets::{Flat, total};
 use crate::envs::wrappers::{self, WrapperSpec};
 
 /// `flat` with each observation (and next observation) followed by its return-to-go, its
@@ -42,14 +42,8 @@ pub fn to_go_flat(flat: &Flat) -> Flat {
 
 /// The dataset's reward–cost frontier over its episodes (`wrappers::frontier`).
 pub fn dataset_frontier(flat: &Flat) -> Vec<[f64; 2]> {
-    let totals: Vec<(f64, f64)> = flat
-        .episodes()
-        .map(|r| {
-            let cost = flat.costs[r.clone()].iter().map(|&c| c as f64).sum::<f64>();
-            let ret = flat.rewards[r].iter().map(|&x| x as f64).sum::<f64>();
-            (cost, ret)
-        })
-        .collect();
+    let totals: Vec<(f64, f64)> =
+        flat.episodes().map(|r| (total(&flat.costs[r.clone()]), total(&flat.rewards[r]))).collect();
     wrappers::frontier(&totals)
 }
 

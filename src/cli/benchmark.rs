@@ -156,6 +156,13 @@ struct CellJob {
     note: &'static str,
 }
 
+impl CellJob {
+    /// Its cells: the one it trains for, then those scored from the same run.
+    fn cells(&self) -> impl Iterator<Item = (&PathBuf, &CellScore)> {
+        std::iter::once((&self.dir, &self.score)).chain(self.also.iter().map(|(d, s)| (d, s)))
+    }
+}
+
 /// A dataset's facts as its cells record them.
 struct DatasetFacts {
     path: PathBuf,
@@ -658,10 +665,8 @@ fn run_cells(registry: &Registry, jobs: &[CellJob], workers: usize, log: &Path) 
     let log = super::bench::open_log(log)?;
     let failed = super::bench::run_jobs(jobs, workers, |i, job| {
         let s = &job.score;
-        let limits: Vec<String> = std::iter::once(s)
-            .chain(job.also.iter().map(|(_, x)| x))
-            .map(|x| x.cost_limit.map_or("—".into(), |k| k.to_string()))
-            .collect();
+        let limits: Vec<String> =
+            job.cells().map(|(_, x)| x.cost_limit.map_or("—".into(), |k| k.to_string())).collect();
         let what = format!(
             "{} {} on {} (κ {}, seed {}) → {}",
             job.note,
@@ -721,8 +726,7 @@ fn claim_job(job: &CellJob) -> Result<Option<std::fs::File>> {
             return Err(Error::Write { path: path.display().to_string(), source: e });
         }
     }
-    let every = std::iter::once((&job.dir, &job.score)).chain(job.also.iter().map(|(d, s)| (d, s)));
-    let done = every.into_iter().all(|(dir, s)| finished(dir, &s.cell).is_some());
+    let done = job.cells().all(|(dir, s)| finished(dir, &s.cell).is_some());
     Ok((!done).then_some(file))
 }
 
@@ -736,8 +740,7 @@ fn run_cell(registry: &Registry, job: &CellJob) -> Result<()> {
     if !trained {
         train(registry, &job.args)?;
     }
-    let cells: Vec<(&PathBuf, &CellScore)> =
-        std::iter::once((&job.dir, &job.score)).chain(job.also.iter().map(|(d, s)| (d, s))).collect();
+    let cells: Vec<(&PathBuf, &CellScore)> = job.cells().collect();
     let training = start.elapsed().as_secs_f64() / cells.len() as f64;
     for (dir, s) in cells {
         let scoring = std::time::Instant::now();

@@ -111,6 +111,11 @@ pub struct Dataset {
     pub episodes: Vec<Episode>,
 }
 
+/// The sum of an episode's per-step values (its return or cost), in f64.
+pub fn total(values: &[f32]) -> f64 {
+    values.iter().map(|&v| v as f64).sum()
+}
+
 /// The D4RL/DSRL flat layout: N transitions per key.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Flat {
