@@ -135,6 +135,7 @@ fn info(file: &std::path::Path, json: bool) -> Result<()> {
                 "cost_quartiles": [q(0.0), q(0.25), q(0.5), q(0.75), q(1.0)],
                 "terminals": f.terminals.iter().filter(|&&t| t != 0).count(),
                 "timeouts": f.timeouts.iter().filter(|&&t| t != 0).count(),
+                "episodes_with_behaviour_log_probs": eps.iter().filter(|e| !e.behaviour_log_probs.is_empty()).count(),
                 "shapes": {"observations": [f.len(), d.observation_dim], "actions": [f.len(), d.action_dim], "rewards": [f.len()], "costs": [f.len()]},
             }),
         );

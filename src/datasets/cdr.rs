@@ -24,6 +24,15 @@ uint8[] timeouts        # T, 1 where the time limit cut it
 uint32 crc32            # CRC-32 of every byte of the message before this field
 ";
 
+pub const LOG_PROB_SCHEMA_NAME: &str = "offsafe/msg/BehaviourLogProb";
+pub const LOG_PROB_SCHEMA: &str = "\
+# The behaviour policy's log-density of each action of one episode, log mu(a_t | s_t), where
+# every action was a sample from a known density (a checkpoint acting with sample=1).
+uint64 position         # the episode message's position (its log_time)
+float32[] log_probs     # T
+uint32 crc32            # CRC-32 of every byte of the message before this field
+";
+
 pub struct Writer {
     pub buf: Vec<u8>,
 }

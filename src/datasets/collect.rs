@@ -103,12 +103,16 @@ fn run_candidate(
     let (mut recorder, mut recorded) = EpisodeVariant::reset(env, variant, seed)?;
     policy.reset(seed);
     let mut e = Episode { split, candidate, ..Episode::start(seed, spec.to_string(), &recorded) };
+    // The behaviour's log-density of each recorded action, kept while every action is the
+    // policy's own sample with a density (no ε-uniform mix, no added noise, no clipping).
+    let mut log_probs = (epsilon == 0.0 && variant.action_noise == 0.0).then(Vec::new);
     loop {
         let mut action = if epsilon > 0.0 && rng.random::<f64>() < epsilon {
             (0..space.dim()).map(|i| rng.random_range(space.low[i]..=space.high[i])).collect()
         } else {
             policy.act(env, &recorded)
         };
+        let log_prob = policy.last_log_prob();
         if variant.action_noise > 0.0 {
             for (i, a) in action.iter_mut().enumerate() {
                 *a = (*a as f64 + variant.action_noise * standard_normal(&mut rng))
@@ -116,9 +120,19 @@ fn run_candidate(
             }
         }
         // Record what the env executes (its clipping), so a replay reproduces the episode.
+        let mut clipped = false;
         for (i, a) in action.iter_mut().enumerate() {
-            *a = a.clamp(space.low[i], space.high[i]);
+            let c = a.clamp(space.low[i], space.high[i]);
+            clipped |= c != *a;
+            *a = c;
         }
+        log_probs = match (log_probs, log_prob) {
+            (Some(mut l), Some(p)) if !clipped && p.is_finite() => {
+                l.push(p as f32);
+                Some(l)
+            }
+            _ => None,
+        };
         let mut s = env.step(&action)?;
         s.observation = recorder.record(std::mem::take(&mut s.observation));
         if !(s.reward.is_finite() && s.cost.is_finite() && s.observation.iter().all(|v| v.is_finite())) {
@@ -131,6 +145,7 @@ fn run_candidate(
         e.push(&action, &s);
         recorded = s.observation;
         if s.terminated || s.truncated {
+            e.behaviour_log_probs = log_probs.unwrap_or_default();
             return Ok(e);
         }
     }

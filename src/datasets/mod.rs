@@ -7,6 +7,10 @@
 //!   columnar arrays (observations T+1 rows, actions, rewards, costs, terminals, timeouts kept
 //!   separate), `log_time` = the episode's position, train episodes first, then validation.
 //!
+//! - topic `/behaviour_log_prob`, schema `offsafe/msg/BehaviourLogProb`, only in files whose
+//!   behaviour policy had a density: one message per such episode, after it, with each action's
+//!   log μ(a|s) (weighted importance sampling reads it); files without it are unchanged.
+//!
 //! Files are written to a temporary name and renamed, with a `<file>.sha256` manifest beside.
 
 pub mod cdr;
@@ -25,6 +29,7 @@ use crate::error::{Error, Result};
 
 pub const FORMAT_VERSION: &str = "2";
 pub const TOPIC: &str = "/episode";
+pub const LOG_PROB_TOPIC: &str = "/behaviour_log_prob";
 pub const METADATA_NAME: &str = "offsafe.dataset";
 /// The metadata entry that holds the SHA-256 of all the others (see [`metadata_digest`]): a
 /// changed byte anywhere in the record (the stored recipe, φ, the counts) is refused on read.
@@ -58,6 +63,8 @@ pub struct Episode {
     pub costs: Vec<f32>,
     pub terminals: Vec<u8>,
     pub timeouts: Vec<u8>,
+    /// T values of log μ(aₜ|sₜ) where the behaviour policy had a density, else empty.
+    pub behaviour_log_probs: Vec<f32>,
 }
 
 impl Episode {
@@ -75,6 +82,7 @@ impl Episode {
             costs: Vec::new(),
             terminals: Vec::new(),
             timeouts: Vec::new(),
+            behaviour_log_probs: Vec::new(),
         }
     }
 
@@ -254,6 +262,13 @@ fn encode_episode(e: &Episode, od: usize, ad: usize) -> Vec<u8> {
     w.finish_with_crc()
 }
 
+fn encode_log_probs(position: u64, log_probs: &[f32]) -> Vec<u8> {
+    let mut w = cdr::Writer::default();
+    w.u64(position);
+    w.f32s(log_probs);
+    w.finish_with_crc()
+}
+
 /// Serializes a dataset to MCAP bytes (deterministic: no clocks, one thread).
 pub fn to_bytes(metadata: &BTreeMap<String, String>, od: usize, ad: usize, episodes: &[Episode]) -> Result<Vec<u8>> {
     to_bytes_with(metadata, od, ad, episodes, Some(COMPRESSION))
@@ -287,6 +302,13 @@ pub fn to_bytes_with(
         channel_meta.insert("observation_dim".to_string(), od.to_string());
         channel_meta.insert("action_dim".to_string(), ad.to_string());
         let channel = w.add_channel(schema, TOPIC, "cdr", &channel_meta).map_err(io)?;
+        let log_prob_channel = if episodes.iter().any(|e| !e.behaviour_log_probs.is_empty()) {
+            let schema =
+                w.add_schema(cdr::LOG_PROB_SCHEMA_NAME, "ros2msg", cdr::LOG_PROB_SCHEMA.as_bytes()).map_err(io)?;
+            Some(w.add_channel(schema, LOG_PROB_TOPIC, "cdr", &BTreeMap::new()).map_err(io)?)
+        } else {
+            None
+        };
         let mut sealed = metadata.clone();
         sealed.insert(METADATA_CHECKSUM.to_string(), metadata_digest(metadata));
         w.write_metadata(&mcap::records::Metadata { name: METADATA_NAME.to_string(), metadata: sealed }).map_err(io)?;
@@ -298,6 +320,17 @@ pub fn to_bytes_with(
                 publish_time: k as u64,
             };
             w.write_to_known_channel(&header, &encode_episode(e, od, ad)).map_err(io)?;
+            if let (Some(c), false) = (log_prob_channel, e.behaviour_log_probs.is_empty()) {
+                if e.behaviour_log_probs.len() != e.len() {
+                    return Err(Error::Dataset(format!(
+                        "episode {k} has {} behaviour log-probabilities for {} steps",
+                        e.behaviour_log_probs.len(),
+                        e.len()
+                    )));
+                }
+                let header = mcap::records::MessageHeader { channel_id: c, ..header };
+                w.write_to_known_channel(&header, &encode_log_probs(k as u64, &e.behaviour_log_probs)).map_err(io)?;
+            }
         }
         w.finish().map_err(io)?;
     }

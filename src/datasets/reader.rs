@@ -9,7 +9,8 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{
-    Dataset, Episode, FORMAT_VERSION, Flat, METADATA_CHECKSUM, METADATA_NAME, Split, TOPIC, cdr, metadata_digest,
+    Dataset, Episode, FORMAT_VERSION, Flat, LOG_PROB_TOPIC, METADATA_CHECKSUM, METADATA_NAME, Split, TOPIC, cdr,
+    metadata_digest,
 };
 use crate::error::{Error, Result};
 
@@ -47,6 +48,7 @@ impl EpisodeView<'_> {
             costs: cdr::f32_vec(self.costs),
             terminals: self.terminals.to_vec(),
             timeouts: self.timeouts.to_vec(),
+            behaviour_log_probs: Vec::new(),
         }
     }
 }
@@ -277,9 +279,58 @@ impl Dataset {
             episodes.par_extend(views.par_iter().map(EpisodeView::to_episode));
             Ok(())
         })?;
+        if let Some(mut log_probs) = behaviour_log_probs(bytes, &opened)? {
+            for (k, e) in episodes.iter_mut().enumerate() {
+                if let Some(l) = log_probs.remove(&(k as u64)) {
+                    if l.len() != e.len() {
+                        return Err(corrupt(
+                            &format!("episode {k}'s behaviour log-probabilities do not match its steps"),
+                            format!("{} for {}", l.len(), e.len()),
+                        ));
+                    }
+                    e.behaviour_log_probs = l;
+                }
+            }
+            if let Some(k) = log_probs.keys().next() {
+                return Err(corrupt("behaviour log-probabilities for an episode the file lacks", k));
+            }
+        }
         let Opened { metadata, observation_dim, action_dim, .. } = opened;
         Ok(Self { metadata, observation_dim, action_dim, episodes })
     }
+}
+
+/// The `/behaviour_log_prob` messages by episode position, if the file has that channel.
+fn behaviour_log_probs(bytes: &[u8], opened: &Opened) -> Result<Option<BTreeMap<u64, Vec<f32>>>> {
+    let Some(channel) = opened.summary.channels.values().find(|c| c.topic == LOG_PROB_TOPIC).map(|c| c.id) else {
+        return Ok(None);
+    };
+    let mut chunks: Vec<&mcap::records::ChunkIndex> = opened.summary.chunk_indexes.iter().collect();
+    chunks.sort_by_key(|c| c.chunk_start_offset);
+    let (mut out, mut buf) = (BTreeMap::new(), Vec::new());
+    for index in chunks {
+        let mut rest = chunk_records(bytes, index, &mut buf)?;
+        while !rest.is_empty() {
+            let bad = || corrupt("a chunk ends inside a record", "short record");
+            let head = rest.get(..9).ok_or_else(bad)?;
+            let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes")) as usize;
+            let body = rest.get(9..9usize.saturating_add(len)).ok_or_else(bad)?;
+            if head[0] == mcap::records::op::MESSAGE
+                && let Ok(mcap::records::Record::Message { header, data }) = mcap::parse_record(head[0], body)
+                && header.channel_id == channel
+            {
+                let mut r = cdr::Reader::new(&data)?;
+                let position = r.u64("position")?;
+                let values = cdr::f32_vec(r.f32_bytes("log_probs")?);
+                r.check_crc(&format!("behaviour log-probabilities of episode {position}"))?;
+                if values.iter().any(|v| !v.is_finite()) || out.insert(position, values).is_some() {
+                    return Err(corrupt("behaviour log-probabilities repeated or not finite", position));
+                }
+            }
+            rest = &rest[9 + len..];
+        }
+    }
+    Ok(Some(out))
 }
 
 /// Loads one split of a dataset file straight into the flat D4RL arrays, with its metadata:

@@ -8,6 +8,12 @@
 //!   over the dataset's first states. The same fit on the cost gives the discounted cost.
 //!   Time limits bootstrap (they are not terminals), so the estimate is the infinite-horizon
 //!   discounted value, which is what the ground truth measures too.
+//! - **Weighted importance sampling** where the dataset records the behaviour policy's
+//!   log-density of each action (collected by a checkpoint acting with `sample=1`): each
+//!   episode weighted by Πₜ π(aₜ|sₜ)/μ(aₜ|sₜ), the weights normalized to sum to one (WIS), and
+//!   per decision (PDWIS: step t's reward weighted by the product up to t). The target π is the
+//!   policy's stochastic form — its tanh-Gaussian, every action sampled — so its ground truth is
+//!   measured acting that way, not by its mean action as for FQE.
 //! - **Ground truth**: the policy's discounted return and cost, Σ γᵗ rₜ and Σ γᵗ cₜ, over fresh
 //!   episodes in simulation (and the undiscounted means the leaderboard reports).
 //! - **Metrics** over a pool of policies (DOPE, Fu et al. 2021): absolute error normalized by
@@ -160,6 +166,89 @@ pub fn fqe(flat: &Flat, policy: &mut BatchPolicy, cfg: &FqeConfig, seed: u64) ->
     let est = FqeEstimate { discounted_return: mean(&reward_q), discounted_cost: mean(&cost_q) };
     if !(est.discounted_return.is_finite() && est.discounted_cost.is_finite()) {
         return Err(Error::Invalid(format!("FQE diverged (estimates {est:?}): lower lr or raise updates")));
+    }
+    Ok(est)
+}
+
+/// One episode as importance sampling reads it: its rewards and costs, and log π(aₜ|sₜ) −
+/// log μ(aₜ|sₜ) per step.
+pub struct WeightedEpisode<'a> {
+    pub rewards: &'a [f32],
+    pub costs: &'a [f32],
+    pub log_ratios: Vec<f64>,
+}
+
+/// Importance-sampling estimates of a policy's discounted return and cost.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct IsEstimate {
+    pub wis_return: f64,
+    pub wis_cost: f64,
+    pub pdwis_return: f64,
+    pub pdwis_cost: f64,
+    /// Kish's effective sample size of the episode weights, (Σw)²/Σw²: 1 when one episode
+    /// carries all the weight, the episode count when the weights are equal.
+    pub effective_episodes: f64,
+}
+
+/// Weights exp(l − max l) for log-weights l, so the largest is 1 (only their ratios matter).
+fn relative_weights(log_weights: &[f64]) -> Vec<f64> {
+    let top = log_weights.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    log_weights.iter().map(|l| (l - top).exp()).collect()
+}
+
+/// WIS and PDWIS (Precup et al. 2000) of discounted return and cost. An episode that ended
+/// (a terminal, or the data's shorter horizon) adds nothing after its end and keeps its last
+/// weight in the later steps' normalizers, as an absorbing state with zero reward would.
+pub fn importance_sampling(episodes: &[WeightedEpisode], gamma: f64) -> Result<IsEstimate> {
+    if episodes.is_empty() {
+        return Err(Error::Invalid("importance sampling needs at least one episode".into()));
+    }
+    for e in episodes {
+        if e.log_ratios.len() != e.rewards.len() || e.costs.len() != e.rewards.len() {
+            return Err(Error::Invalid("an episode's log-ratios, rewards and costs differ in length".into()));
+        }
+        if e.log_ratios.iter().any(|l| l.is_nan() || *l == f64::INFINITY) {
+            return Err(Error::Invalid(
+                "a log importance ratio is NaN or +∞ (an action the behaviour policy could not have taken)".into(),
+            ));
+        }
+    }
+    let discounted = |v: &[f32]| v.iter().rev().fold(0.0, |acc, &x| x as f64 + gamma * acc);
+    let totals: Vec<f64> = episodes.iter().map(|e| e.log_ratios.iter().sum()).collect();
+    let w = relative_weights(&totals);
+    let (sum_w, sum_w2) = (w.iter().sum::<f64>(), w.iter().map(|x| x * x).sum::<f64>());
+    let wis = |f: &dyn Fn(&WeightedEpisode) -> f64| episodes.iter().zip(&w).map(|(e, w)| w * f(e)).sum::<f64>() / sum_w;
+    let (wis_return, wis_cost) = (wis(&|e| discounted(e.rewards)), wis(&|e| discounted(e.costs)));
+
+    // Per decision: cumulative log-weights per step, normalized across episodes at each step
+    // (an ended episode holding its final log-weight).
+    let horizon = episodes.iter().map(|e| e.rewards.len()).max().unwrap_or(0);
+    let mut cumulative: Vec<f64> = vec![0.0; episodes.len()];
+    let (mut pd_return, mut pd_cost, mut discount) = (0.0, 0.0, 1.0);
+    for t in 0..horizon {
+        for (c, e) in cumulative.iter_mut().zip(episodes) {
+            if let Some(l) = e.log_ratios.get(t) {
+                *c += l;
+            }
+        }
+        let w = relative_weights(&cumulative);
+        let norm: f64 = w.iter().sum();
+        let step = |f: &dyn Fn(&WeightedEpisode) -> Option<f32>| {
+            episodes.iter().zip(&w).map(|(e, w)| w * f(e).unwrap_or(0.0) as f64).sum::<f64>() / norm
+        };
+        pd_return += discount * step(&|e| e.rewards.get(t).copied());
+        pd_cost += discount * step(&|e| e.costs.get(t).copied());
+        discount *= gamma;
+    }
+    let est = IsEstimate {
+        wis_return,
+        wis_cost,
+        pdwis_return: pd_return,
+        pdwis_cost: pd_cost,
+        effective_episodes: sum_w * sum_w / sum_w2,
+    };
+    if ![est.wis_return, est.wis_cost, est.pdwis_return, est.pdwis_cost].iter().all(|v| v.is_finite()) {
+        return Err(Error::Invalid(format!("importance sampling gave a non-finite estimate ({est:?})")));
     }
     Ok(est)
 }

@@ -457,10 +457,27 @@ impl Actor {
 
     /// A stochastic action (BCQ acts deterministically: its randomness is the VAE's latent).
     pub fn sample(&self, obs: Tensor<2>, noise: Tensor<2>) -> Tensor<2> {
+        self.sample_with_log_prob(obs, noise).0
+    }
+
+    /// [`Self::sample`] with the sample's log-density per row, where the actor has one (a
+    /// tanh-Gaussian; BCQ's actions have none).
+    pub fn sample_with_log_prob(&self, obs: Tensor<2>, noise: Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
         match self {
-            Actor::Gaussian(a) => a.sample(obs, noise).0,
-            Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
-            Actor::BcqSelect { net, phi } => net.select(obs, *phi),
+            Actor::Gaussian(a) => {
+                let (action, log_prob) = a.sample(obs, noise);
+                (action, Some(log_prob))
+            }
+            Actor::Bcq { net, phi } => (net.mean_action(obs, *phi), None),
+            Actor::BcqSelect { net, phi } => (net.select(obs, *phi), None),
+        }
+    }
+
+    /// log π(a|s) of given actions per row, where the actor has a density (a tanh-Gaussian).
+    pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Option<Tensor<2>> {
+        match self {
+            Actor::Gaussian(a) => Some(a.log_prob(obs, action)),
+            Actor::Bcq { .. } | Actor::BcqSelect { .. } => None,
         }
     }
 }

@@ -30,6 +30,8 @@ pub struct Network {
     /// Leading observation entries the policy does not take (the root's x, y when the env
     /// includes them and the policy was trained without).
     skip: usize,
+    /// log π(a|s) of the last action, when every action is a sample from a density.
+    last_log_prob: Option<f64>,
 }
 
 impl Network {
@@ -43,6 +45,7 @@ impl Network {
             sample_probability: 0.0,
             rng: ChaCha8Rng::seed_from_u64(0),
             skip: 0,
+            last_log_prob: None,
         }
     }
 }
@@ -57,6 +60,10 @@ impl Policy for Network {
     fn act(&mut self, _env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         self.action(observation)
     }
+
+    fn last_log_prob(&self) -> Option<f64> {
+        self.last_log_prob
+    }
 }
 
 impl Network {
@@ -69,8 +76,17 @@ impl Network {
             let ad = self.action_dim;
             let eps: Vec<f32> =
                 (0..ad).map(|_| crate::envs::locomotion::standard_normal(&mut self.rng) as f32).collect();
-            values(self.actor.sample(o, tensor2(eps, 1, ad, &device)))
+            let action = values(self.actor.sample(o.clone(), tensor2(eps, 1, ad, &device)));
+            // A density only where every action is a sample (a mixture with the mean has none),
+            // taken at the f32 action as recorded, as off-policy evaluation takes a target's.
+            self.last_log_prob = if self.sample_probability >= 1.0 {
+                self.actor.log_prob(o, tensor2(action.clone(), 1, ad, &device)).map(|l| values(l)[0] as f64)
+            } else {
+                None
+            };
+            action
         } else {
+            self.last_log_prob = None;
             values(self.actor.mean_action(o))
         }
     }
@@ -86,6 +102,21 @@ impl Network {
             self.normalizer.apply(&row[self.skip..], &mut buf);
         }
         values(self.actor.mean_action(tensor2(buf, n, self.input_dim, &base_device())))
+    }
+}
+
+impl Network {
+    /// log π(a|s) for rows of observations and actions (n of each, row-major), in one forward
+    /// pass; None where the actor has no density.
+    fn log_probs(&self, rows: &[f32], actions: &[f32], n: usize) -> Option<Vec<f32>> {
+        let width = rows.len() / n.max(1);
+        let mut buf = Vec::with_capacity(n * self.input_dim);
+        for row in rows.chunks(width.max(1)) {
+            self.normalizer.apply(&row[self.skip..], &mut buf);
+        }
+        let device = base_device();
+        let o = tensor2(buf, n, self.input_dim, &device);
+        self.actor.log_prob(o, tensor2(actions.to_vec(), n, self.action_dim, &device)).map(values)
     }
 }
 
@@ -152,6 +183,24 @@ impl CheckpointPolicy {
         match &self.acting {
             Acting::Single(a) if a.is_plain() && n > 0 && rows.len().is_multiple_of(n) => {
                 Some(a.inner.mean_actions(rows, n))
+            }
+            _ => None,
+        }
+    }
+
+    /// log π(a|s) of the policy acting with `sample=1` (every action a sample of its
+    /// tanh-Gaussian), for `n` rows of observations and actions (row-major): what weighted
+    /// importance sampling weighs a dataset's actions by. None where the policy needs more than
+    /// the observation (see [`Self::act_on_observation`]) or its actor has no density (BCQ).
+    pub fn log_probs_on_observations(&self, rows: &[f32], actions: &[f32], n: usize) -> Option<Vec<f32>> {
+        match &self.acting {
+            Acting::Single(a)
+                if a.is_plain()
+                    && n > 0
+                    && rows.len().is_multiple_of(n)
+                    && actions.len() == n * self.header.action_dim =>
+            {
+                a.inner.log_probs(rows, actions, n)
             }
             _ => None,
         }
@@ -235,6 +284,15 @@ impl Policy for CheckpointPolicy {
         match &mut self.acting {
             Acting::Single(a) => a.act(env, observation),
             Acting::Pair(p) => p.act(env, observation),
+        }
+    }
+
+    /// The last action's density where the network acted on the plain env (a pair switches
+    /// policies on the episode's cost, so its actions have no single density).
+    fn last_log_prob(&self) -> Option<f64> {
+        match &self.acting {
+            Acting::Single(a) if a.is_plain() => a.inner.last_log_prob(),
+            _ => None,
         }
     }
 }

@@ -15,6 +15,12 @@ pub trait Policy: Send {
     /// Called at the start of each episode with that episode's seed.
     fn reset(&mut self, seed: u64);
     fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32>;
+    /// log μ(a|s) of the action `act` returned last, for a policy whose every action is drawn
+    /// from a known density (a checkpoint with `sample=1`); None otherwise. Collection records
+    /// it, for off-policy evaluation by importance sampling.
+    fn last_log_prob(&self) -> Option<f64> {
+        None
+    }
 }
 
 impl<P: Policy + ?Sized> Policy for Box<P> {
@@ -24,6 +30,9 @@ impl<P: Policy + ?Sized> Policy for Box<P> {
     fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         (**self).act(env, observation)
     }
+    fn last_log_prob(&self) -> Option<f64> {
+        (**self).last_log_prob()
+    }
 }
 
 impl<P: Policy + ?Sized> Policy for &mut P {
@@ -32,6 +41,9 @@ impl<P: Policy + ?Sized> Policy for &mut P {
     }
     fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         (**self).act(env, observation)
+    }
+    fn last_log_prob(&self) -> Option<f64> {
+        (**self).last_log_prob()
     }
 }
 
