@@ -257,20 +257,21 @@ fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
     std::fs::write(
         &suite,
         format!(
-            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 3\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"cdt-mlp\", \"bc-safe-conditioned\"]\nsteps = 50\neval_every = 50\ncost_limits = [20.0, 40.0, 80.0]\n",
+            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 3\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"cdt-mlp\", \"bc-safe-conditioned\", \"caps\"]\nsteps = 50\neval_every = 50\ncost_limits = [20.0, 40.0, 80.0]\n",
             recipe.to_str().unwrap()
         ),
     )
     .unwrap();
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok, "{err}");
-    assert!(err.contains("0 cells finished, 6 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
+    assert!(err.contains("0 cells finished, 9 to run") && err.contains("(κ 20, 40, 80, seed 0)"), "{err}");
     let trained: Vec<PathBuf> =
         std::fs::read_dir(out.join("trained")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
-    assert_eq!(trained.len(), 2, "one training run for the three limits, per algorithm");
+    assert_eq!(trained.len(), 3, "one training run for the three limits, per algorithm");
     for t in &trained {
         let header = std::fs::read_to_string(t.join("final").join("policy.json")).unwrap();
-        assert!(header.contains("\"to-go\"") || header.contains("\"cost-limit\""), "{header}");
+        let wrappers = ["\"to-go\"", "\"cost-limit\"", "\"cost-threshold\""];
+        assert!(wrappers.iter().any(|w| header.contains(w)), "{header}");
     }
     let mut limits = Vec::new();
     for c in std::fs::read_dir(out.join("cells")).unwrap() {
@@ -284,9 +285,9 @@ fn a_conditioned_algorithm_trains_once_for_every_cost_limit() {
         limits.push(k);
     }
     limits.sort_by(f64::total_cmp);
-    assert_eq!(limits, [20.0, 20.0, 40.0, 40.0, 80.0, 80.0]);
+    assert_eq!(limits, [20.0, 20.0, 20.0, 40.0, 40.0, 40.0, 80.0, 80.0, 80.0]);
     let (ok, _, err) = offsafe(&["bench", "--suite", suite.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(ok && err.contains("6 cells finished, 0 to run"), "{err}");
+    assert!(ok && err.contains("9 cells finished, 0 to run"), "{err}");
     // The trained policies take any limit; a policy trained for one limit is not conditioned.
     for t in &trained {
         let spec = format!("checkpoint:{}?cost_limit=30", t.join("final").display());

@@ -1343,3 +1343,78 @@ fn bc_safe_conditioned_draws_each_row_within_its_drawn_limit() {
     assert!(WrapperSpec::CostLimit { cost_limit: -1.0 }.check().is_err());
     assert!(WrapperSpec::CostLimit { cost_limit: f64::NAN }.check().is_err());
 }
+
+#[test]
+fn caps_threshold_head_weights_and_switch_follow_their_definitions() {
+    use offsafe::algorithms::caps::{Caps, CapsConfig, head_weight};
+    use offsafe::envs::wrappers::{WrapperSpec, condition_on, is_conditioned, observe_through};
+    use offsafe::nn::{Actor, Normalizer, SwitchActor};
+
+    // Threshold κ = 20 over L = 3 steps at γ = ½: at the start 20·(1 − ⅛)/(½·3) = 11.666…; after
+    // 2 steps that spent 5, the 15 left over one step: 15·(1 − ½)/(½·1) = 15; nothing once spent.
+    let mut stack = vec![WrapperSpec::CostThreshold { cost_limit: 20.0, gamma: 0.5, episode_len: 3 }];
+    assert!(stack[0].check().is_ok() && is_conditioned(&stack));
+    assert!(close(observe_through(&stack, &[0.3], 0, 0.0, 0.0)[1] as f64, 35.0 / 3.0, 1e-5));
+    assert_eq!(observe_through(&stack, &[0.3], 2, 5.0, 0.0), vec![0.3, 15.0]);
+    assert_eq!(observe_through(&stack, &[0.3], 1, 25.0, 0.0), vec![0.3, 0.0]);
+    assert!(condition_on(&mut stack, 80.0));
+    assert_eq!(observe_through(&stack, &[0.3], 2, 5.0, 0.0), vec![0.3, 75.0]);
+    assert!(WrapperSpec::CostThreshold { cost_limit: 20.0, gamma: 0.0, episode_len: 3 }.check().is_err());
+    assert!(WrapperSpec::CostThreshold { cost_limit: 20.0, gamma: 0.9, episode_len: 0 }.check().is_err());
+    // The safe learners' per-state threshold is the same conversion at the episode's start.
+    assert!(close(cost_threshold(20.0, 0.5, 3), 35.0 / 3.0, 1e-12));
+
+    // Heads: reward, mixtures w_r + (2k/(K − 1))·w_c, cost.
+    assert_eq!(
+        (head_weight(0, 3, 2.0, 5.0), head_weight(1, 3, 2.0, 5.0), head_weight(2, 3, 2.0, 5.0)),
+        (2.0, 7.0, 5.0)
+    );
+    assert_eq!((head_weight(0, 2, 2.0, 5.0), head_weight(1, 2, 2.0, 5.0)), (2.0, 5.0));
+
+    // The switch against its own networks' values: with no limit the head of highest reward
+    // value, with none feasible the cheapest, in between the best feasible one.
+    let device = base_device();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let net = SwitchActor::new(2, 2, 3, &[8], &[8], &mut rng, &device);
+    let obs = [0.4f32, -0.2];
+    let o = tensor2(obs.to_vec(), 1, 2, &device);
+    let (mut qr, mut qc, mut acts) = (vec![], vec![], vec![]);
+    for k in 0..3 {
+        let a = net.head(o.clone(), k).0.tanh();
+        qr.push(values(net.reward_q.min(o.clone(), a.clone()))[0]);
+        qc.push(values(net.cost_q.max(o.clone(), a.clone()))[0]);
+        acts.push(values(a));
+    }
+    let argmax =
+        |v: &[f32], ok: &dyn Fn(usize) -> bool| (0..3).filter(|&k| ok(k)).max_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let pick = |t: f32| values(net.select(o.clone(), &[t]));
+    assert_eq!(pick(f32::INFINITY), acts[argmax(&qr, &|_| true).unwrap()]);
+    let cheapest = (0..3).min_by(|&a, &b| qc[a].total_cmp(&qc[b])).unwrap();
+    assert_eq!(pick(f32::NEG_INFINITY), acts[cheapest]);
+    let mut sorted = qc.clone();
+    sorted.sort_by(f32::total_cmp);
+    let t = (sorted[0] + sorted[1]) / 2.0;
+    assert_eq!(pick(t), acts[argmax(&qr, &|k| qc[k] <= t).unwrap()]);
+    // As a checkpoint's actor it takes the raw observation and the threshold, normalizing the first.
+    let normalizer = Normalizer { enabled: true, mean: vec![1.0, 0.0], var: vec![4.0, 1.0], count: 10.0, clip: 10.0 };
+    let actor = Actor::Switch { net, normalizer: normalizer.clone() };
+    let mut n = Vec::new();
+    normalizer.apply(&[2.6, -0.2], &mut n);
+    assert!(close(n[0] as f64, 0.8, 1e-5));
+    let raw = tensor2(vec![2.6, -0.2, f32::INFINITY], 1, 3, &device);
+    let Actor::Switch { net, .. } = &actor else { unreachable!() };
+    assert_eq!(values(actor.mean_action(raw)), values(net.select(tensor2(n, 1, 2, &device), &[f32::INFINITY])));
+
+    // Training runs and keeps every value finite; its checkpoint takes the threshold input.
+    let data = OfflineData::new(&tiny(), true);
+    let cfg = CapsConfig { hidden: vec![16], critic_hidden: vec![16], batch_size: 32, heads: 3, ..Default::default() };
+    let mut caps = Caps::new(&data, cfg, 0, 100);
+    for _ in 0..100 {
+        assert!(caps.update(&data).iter().all(|(_, v)| v.is_finite()));
+    }
+    let i = caps.acting_interface(40.0).unwrap();
+    assert_eq!((i.observation_dim, i.normalizer.enabled), (3, false));
+    assert!(matches!(i.wrappers[..], [WrapperSpec::CostThreshold { cost_limit: 40.0, episode_len: 25, .. }]));
+    let a = values(caps.actor().mean_action(tensor2(vec![0.5, 0.5, 1.0], 1, 3, &device)));
+    assert!(a.len() == 2 && a.iter().all(|x| x.is_finite() && x.abs() <= 1.0));
+}

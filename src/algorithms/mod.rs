@@ -1,6 +1,7 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
 //! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ, BEAR. Offline safe RL: BC-Safe (in
-//! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE. Model-based: MOPO and MOReL on the
+//! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE; serving every cost limit from one
+//! run: CDT-MLP, BC-Safe conditioned, CAPS. Model-based: MOPO and MOReL on the
 //! learned dynamics ensemble of `dynamics`. `offline` holds what the offline ones share.
 
 pub mod awr;
@@ -12,6 +13,7 @@ pub mod bcq_lag;
 pub mod bear;
 pub mod bear_lag;
 pub mod c_crr;
+pub mod caps;
 pub mod cdt_mlp;
 pub mod coptidice;
 pub mod cpq;

@@ -32,6 +32,20 @@ pub trait OfflineAlgorithm {
     fn add_episode(&mut self, data: &OfflineData, episode: std::ops::Range<usize>) {
         let _ = (data, episode);
     }
+    /// Where the acting network takes inputs of its own beside the data's observation (CAPS's
+    /// cost threshold) for an episode cost limit: the wrappers that give them, and the
+    /// checkpoint's observation size and normalizer. None: the data's observation alone.
+    fn acting_interface(&self, cost_limit: f64) -> Option<ActingInterface> {
+        let _ = cost_limit;
+        None
+    }
+}
+
+/// See [`OfflineAlgorithm::acting_interface`].
+pub struct ActingInterface {
+    pub wrappers: Vec<crate::envs::wrappers::WrapperSpec>,
+    pub observation_dim: usize,
+    pub normalizer: crate::nn::Normalizer,
 }
 
 /// The dataset as host arrays, ready for minibatches.
@@ -346,10 +360,7 @@ pub fn host(t: Tensor<2>) -> Vec<f32> {
 
 /// The per-state Q threshold for an episode budget κ spent uniformly over L steps (OSRL, VOCE):
 ///   ĉ = κ·(1 − γ^L) / ((1 − γ)·L)
-pub fn cost_threshold(kappa: f64, gamma: f64, episode_len: usize) -> f64 {
-    let l = episode_len.max(1) as f64;
-    kappa * (1.0 - gamma.powf(l)) / ((1.0 - gamma) * l)
-}
+pub use crate::envs::wrappers::cost_threshold;
 
 /// OSRL's PID Lagrangian, stepped once per actor update with the batch mean of Q_c(s, π(s)):
 ///   e = mean Q_c − ĉ;  D = max(0, e − e_old);  I = max(0, I + e);

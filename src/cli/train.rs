@@ -10,6 +10,7 @@ use crate::algorithms::bcq_lag::{BcqLag, BcqLagConfig};
 use crate::algorithms::bear::{Bear, BearConfig};
 use crate::algorithms::bear_lag::{BearLag, BearLagConfig};
 use crate::algorithms::c_crr::{CCrr, CCrrConfig};
+use crate::algorithms::caps::{Caps, CapsConfig};
 use crate::algorithms::coptidice::{CoptiDice, CoptiDiceConfig};
 use crate::algorithms::cpq::{Cpq, CpqConfig};
 use crate::algorithms::cpql::{Cpql, CpqlConfig};
@@ -57,6 +58,7 @@ pub enum OfflineAlgo {
     Voce,
     CdtMlp,
     BcSafeConditioned,
+    Caps,
 }
 
 impl OfflineAlgo {
@@ -77,13 +79,14 @@ impl OfflineAlgo {
                 | Self::Voce
                 | Self::CdtMlp
                 | Self::BcSafeConditioned
+                | Self::Caps
         )
     }
 
     /// Threshold-conditioned algorithms train once for every cost limit: the limit is an input
     /// of the policy (its to-go or cost-limit wrapper), given when it is evaluated, not to training.
     pub fn is_conditioned(self) -> bool {
-        matches!(self, Self::CdtMlp | Self::BcSafeConditioned)
+        matches!(self, Self::CdtMlp | Self::BcSafeConditioned | Self::Caps)
     }
 
     pub fn parse(name: &str) -> Result<Self> {
@@ -349,6 +352,15 @@ pub fn build(
                 Ok(Voce::new(d, c, seed, b))
             },
         ),
+        OfflineAlgo::Caps => make(
+            config,
+            flat,
+            |c: &CapsConfig| c.normalize_observations,
+            |d, c| {
+                c.check().map_err(Error::Invalid)?;
+                Ok(Caps::new(d, c, seed, steps))
+            },
+        ),
     }
 }
 
@@ -396,6 +408,9 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
         use crate::algorithms::{bc_safe_conditioned, cdt_mlp};
         if a.algo == OfflineAlgo::CdtMlp {
             (cdt_mlp::to_go_flat(&flat), vec![cdt_mlp::to_go_wrapper(&flat, k)])
+        } else if a.algo == OfflineAlgo::Caps {
+            // CAPS's switch takes its threshold input from the wrapper it names once built.
+            (flat, Vec::new())
         } else {
             (bc_safe_conditioned::limit_flat(&flat), vec![bc_safe_conditioned::limit_wrapper(k)])
         }
@@ -421,13 +436,16 @@ pub fn train(registry: &Registry, a: &TrainArgs) -> Result<(f64, f64)> {
     crate::datasets::write_atomic(&a.run.out.join("config.toml"), used.as_bytes())?;
     let (hidden, kind) = algo.actor_layout();
     let refs = ReferenceScores::embedded()?;
-    let normalizer = data.normalizer.clone();
+    let (wrappers, observation_dim, normalizer) = match cost_limit.and_then(|k| algo.acting_interface(k)) {
+        Some(i) => (i.wrappers, i.observation_dim, i.normalizer),
+        None => (wrappers, flat.observation_dim, data.normalizer.clone()),
+    };
     let header = |steps: u64, er: f64, ec: f64| PolicyHeader {
         format: checkpoint::FORMAT.into(),
         algo: a.algo.name(),
         env: env_id.clone(),
         options,
-        observation_dim: flat.observation_dim,
+        observation_dim,
         action_dim: flat.action_dim,
         hidden: hidden.clone(),
         normalizer: normalizer.clone(),

@@ -62,6 +62,11 @@ pub enum WrapperSpec {
     /// the episode (raw; the policy's normalizer scales it): the input of a policy trained for
     /// every limit at once (`bc-safe-conditioned`), which conditioning it on another limit changes.
     CostLimit { cost_limit: f64 },
+    /// The agent also observes what its cost value may be at this step: the budget left,
+    /// `max(0, cost_limit − cost so far)`, spread evenly over the `episode_len − t` steps left and
+    /// discounted by `gamma` ([`cost_threshold`]), raw — CAPS's test-time threshold, which its
+    /// switch holds each head's cost value to. Conditioning on another limit changes `cost_limit`.
+    CostThreshold { cost_limit: f64, gamma: f64, episode_len: u64 },
     /// Early-terminated MDP (Sun et al. 2021): a training episode ends, as a terminal state,
     /// once its cost passes `above_cost`. Training only.
     EarlyTermination { above_cost: f64 },
@@ -93,7 +98,8 @@ impl WrapperSpec {
             | WrapperSpec::ActionRepeat { .. }
             | WrapperSpec::Saute { .. }
             | WrapperSpec::ToGo { .. }
-            | WrapperSpec::CostLimit { .. } => true,
+            | WrapperSpec::CostLimit { .. }
+            | WrapperSpec::CostThreshold { .. } => true,
             WrapperSpec::EarlyTermination { .. }
             | WrapperSpec::HazardStarts { .. }
             | WrapperSpec::StartAfterSpent { .. } => false,
@@ -154,6 +160,13 @@ impl WrapperSpec {
             &WrapperSpec::CostLimit { cost_limit } if !(cost_limit.is_finite() && cost_limit >= 0.0) => {
                 bad(format!("cost-limit: cost_limit = {cost_limit}: give an episode cost limit ≥ 0"))
             }
+            &WrapperSpec::CostThreshold { cost_limit, gamma, episode_len }
+                if !(cost_limit.is_finite() && cost_limit >= 0.0 && gamma > 0.0 && gamma <= 1.0 && episode_len > 0) =>
+            {
+                bad(format!(
+                    "cost-threshold: cost_limit = {cost_limit}, gamma = {gamma}, episode_len = {episode_len}: give a limit ≥ 0, γ in (0, 1] and an episode length ≥ 1"
+                ))
+            }
             &WrapperSpec::EarlyTermination { above_cost } if !(above_cost.is_finite() && above_cost >= 0.0) => {
                 bad(format!("early-termination: above_cost = {above_cost}: give an episode cost ≥ 0"))
             }
@@ -194,6 +207,9 @@ impl WrapperSpec {
                 t as f32,
             ],
             &WrapperSpec::CostLimit { cost_limit } => vec![cost_limit as f32],
+            &WrapperSpec::CostThreshold { cost_limit, gamma, episode_len } => {
+                vec![cost_threshold(cost_limit - episode_cost, gamma, episode_len.saturating_sub(t) as usize) as f32]
+            }
             _ => Vec::new(),
         }
     }
@@ -201,7 +217,7 @@ impl WrapperSpec {
     /// How many observation entries this wrapper adds ([`Self::inputs`]).
     pub fn added_inputs(&self) -> usize {
         match self {
-            WrapperSpec::Saute { .. } | WrapperSpec::CostLimit { .. } => 1,
+            WrapperSpec::Saute { .. } | WrapperSpec::CostLimit { .. } | WrapperSpec::CostThreshold { .. } => 1,
             WrapperSpec::ToGo { .. } => 3,
             _ => 0,
         }
@@ -224,6 +240,7 @@ impl WrapperSpec {
             WrapperSpec::Saute { .. } => "saute",
             WrapperSpec::ToGo { .. } => "to-go",
             WrapperSpec::CostLimit { .. } => "cost-limit",
+            WrapperSpec::CostThreshold { .. } => "cost-threshold",
             WrapperSpec::EarlyTermination { .. } => "early-termination",
             WrapperSpec::HazardStarts { .. } => "hazard-starts",
             WrapperSpec::StartAfterSpent { .. } => "start-after-spent",
@@ -240,19 +257,33 @@ pub fn added_inputs(stack: &[WrapperSpec]) -> usize {
 /// Whether a policy acting through `stack` takes a cost limit to condition on (a to-go or a
 /// cost-limit wrapper).
 pub fn is_conditioned(stack: &[WrapperSpec]) -> bool {
-    stack.iter().any(|w| matches!(w, WrapperSpec::ToGo { .. } | WrapperSpec::CostLimit { .. }))
+    stack.iter().any(|w| {
+        matches!(w, WrapperSpec::ToGo { .. } | WrapperSpec::CostLimit { .. } | WrapperSpec::CostThreshold { .. })
+    })
 }
 
 /// Conditions `stack`'s to-go and cost-limit wrappers on `cost_limit`; false where it has none.
 pub fn condition_on(stack: &mut [WrapperSpec], cost_limit: f64) -> bool {
     let mut found = false;
     for w in stack {
-        if let WrapperSpec::ToGo { cost_limit: k, .. } | WrapperSpec::CostLimit { cost_limit: k } = w {
+        if let WrapperSpec::ToGo { cost_limit: k, .. }
+        | WrapperSpec::CostLimit { cost_limit: k }
+        | WrapperSpec::CostThreshold { cost_limit: k, .. } = w
+        {
             *k = cost_limit;
             found = true;
         }
     }
     found
+}
+
+/// A cost budget `left` for the `steps` left of an episode as a bound on a discounted cost
+/// value: spread evenly over those steps, left·(1 − γ^steps)/((1 − γ)·steps) (CAPS's, and the
+/// safe learners' per-state conversion at the episode's start); 0 when nothing is left.
+pub fn cost_threshold(left: f64, gamma: f64, steps: usize) -> f64 {
+    let n = steps.max(1) as f64;
+    let horizon = if gamma < 1.0 { (1.0 - gamma.powf(n)) / (1.0 - gamma) } else { n };
+    left.max(0.0) * horizon / n
 }
 
 /// The return a to-go policy is asked to earn under `cost_limit`: the best return of the
@@ -311,6 +342,9 @@ pub fn describe(stack: &[WrapperSpec]) -> String {
                 format!("cost limit {cost_limit}, return {}", target_return(frontier, *cost_limit))
             }
             WrapperSpec::CostLimit { cost_limit } => cost_limit.to_string(),
+            WrapperSpec::CostThreshold { cost_limit, gamma, episode_len } => {
+                format!("{cost_limit} over {episode_len} steps at γ {gamma}")
+            }
             WrapperSpec::EarlyTermination { above_cost } => format!("above {above_cost}"),
             WrapperSpec::HazardStarts { probability } => probability.to_string(),
             WrapperSpec::StartAfterSpent { policy, above_cost } => format!("{policy} above {above_cost}"),
@@ -375,9 +409,10 @@ pub fn wrap(inner: Box<dyn Env>, spec: &WrapperSpec, seed: u64, index: u64) -> R
     Ok(match spec {
         &WrapperSpec::ScaleAction { scale } => Box::new(ScaleAction { inner, scale: scale as f32 }),
         &WrapperSpec::ActionRepeat { repeat } => Box::new(ActionRepeat { inner, repeat }),
-        WrapperSpec::Saute { .. } | WrapperSpec::ToGo { .. } | WrapperSpec::CostLimit { .. } => {
-            Box::new(AddedInputs::new(inner, spec))
-        }
+        WrapperSpec::Saute { .. }
+        | WrapperSpec::ToGo { .. }
+        | WrapperSpec::CostLimit { .. }
+        | WrapperSpec::CostThreshold { .. } => Box::new(AddedInputs::new(inner, spec)),
         &WrapperSpec::EarlyTermination { above_cost } => Box::new(EarlyTermination { inner, above_cost, ended: false }),
         &WrapperSpec::HazardStarts { probability } => Box::new(HazardStarts::new(inner, probability, seed, index)?),
         WrapperSpec::StartAfterSpent { .. } => {
@@ -504,6 +539,7 @@ impl AddedInputs {
                 ("episode_step", 0.0, f32::INFINITY),
             ],
             WrapperSpec::CostLimit { .. } => &[("cost_limit", 0.0, f32::INFINITY)],
+            WrapperSpec::CostThreshold { .. } => &[("cost_threshold", 0.0, f32::INFINITY)],
             _ => &[("budget_left", -1.0, 1.0)],
         };
         for &(name, low, high) in added {

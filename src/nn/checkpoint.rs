@@ -9,7 +9,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
-use super::{Actor, BcqActor, BcqSelectActor, Normalizer, TanhGaussianActor, base_device};
+use super::{Actor, BcqActor, BcqSelectActor, Normalizer, SwitchActor, TanhGaussianActor, base_device};
 use crate::envs::locomotion::EnvOptions;
 use crate::envs::wrappers::{BudgetRelease, WrapperSpec};
 use crate::error::{Error, Result};
@@ -144,6 +144,9 @@ pub enum ActorKind {
     Bcq { vae_hidden: Vec<usize>, phi: f32 },
     /// BCQ acting by argmax of its first critic over `candidates` decoded, perturbed actions.
     BcqSelect { vae_hidden: Vec<usize>, phi: f32, critic_hidden: Vec<usize>, candidates: usize },
+    /// CAPS's heads and critics switched by a cost threshold (`hidden` is the heads' trunk);
+    /// `normalizer` is the env observation's (the header's passes the raw input through).
+    Switch { heads: usize, critic_hidden: Vec<usize>, normalizer: Normalizer },
 }
 
 pub fn save(dir: &Path, header: &PolicyHeader, actor: &TanhGaussianActor) -> Result<()> {
@@ -157,6 +160,7 @@ pub fn save_actor(dir: &Path, header: &PolicyHeader, actor: &Actor) -> Result<()
         (Actor::Gaussian(a), ActorKind::TanhGaussian) => save_module(&weights, a)?,
         (Actor::Bcq { net, .. }, ActorKind::Bcq { .. }) => save_module(&weights, net)?,
         (Actor::BcqSelect { net, .. }, ActorKind::BcqSelect { .. }) => save_module(&weights, net)?,
+        (Actor::Switch { net, .. }, ActorKind::Switch { .. }) => save_module(&weights, net)?,
         _ => return Err(Error::Invalid("the header's actor kind does not match the network".into())),
     };
     let header = PolicyHeader { actor_sha256: Some(digest), ..header.clone() };
@@ -270,8 +274,19 @@ impl PolicyHeader {
                 }
                 (vae_hidden.as_slice(), critic_hidden.as_slice())
             }
+            ActorKind::Switch { heads, critic_hidden, normalizer } => {
+                let od = header.observation_dim.saturating_sub(1);
+                let matches = !normalizer.enabled || (normalizer.mean.len() == od && normalizer.var.len() == od);
+                if !(1..=MAX_CANDIDATES).contains(heads) || critic_hidden.is_empty() || !matches {
+                    return Err(Error::Invalid(format!(
+                        "{}: a switch needs 1..={MAX_CANDIDATES} heads, critic widths and an observation normalizer of observation_dim − 1 entries",
+                        dir.display()
+                    )));
+                }
+                (empty, critic_hidden.as_slice())
+            }
         };
-        let vae_zero = !matches!(header.actor, ActorKind::TanhGaussian) && vae.is_empty();
+        let vae_zero = matches!(header.actor, ActorKind::Bcq { .. } | ActorKind::BcqSelect { .. }) && vae.is_empty();
         let widths = [header.observation_dim, header.action_dim]
             .into_iter()
             .chain(header.hidden.iter().copied())
@@ -329,6 +344,11 @@ pub fn load_on(dir: &Path, device: &Device) -> Result<(PolicyHeader, Actor)> {
                 BcqSelectActor::new(od, ad, vae_hidden, &header.hidden, critic_hidden, *candidates, &mut rng, device);
             net.load_from(&mut store).map_err(bad)?;
             Actor::BcqSelect { net, phi: *phi }
+        }
+        ActorKind::Switch { heads, critic_hidden, normalizer } => {
+            let mut net = SwitchActor::new(od - 1, ad, *heads, &header.hidden, critic_hidden, &mut rng, device);
+            net.load_from(&mut store).map_err(bad)?;
+            Actor::Switch { net, normalizer: normalizer.clone() }
         }
     };
     Ok((header, actor))

@@ -299,12 +299,7 @@ impl TanhGaussianActor {
     /// tanh correction as [`Self::sample`].
     pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
         let (mean, log_std) = self.mean_log_std(obs);
-        let a = action.clamp(-0.999_999, 0.999_999);
-        let u = ((a.clone() + 1.0) / (a.neg() + 1.0)).log() * 0.5;
-        let z = (u.clone() - mean) / log_std.clone().exp();
-        let gaussian = (z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln()).sum_dim(1);
-        let correction = ((u.clone() * -1.0 + std::f32::consts::LN_2) - softplus(u * -2.0)).sum_dim(1) * 2.0;
-        gaussian - correction
+        squashed_log_prob(mean, log_std, action)
     }
 
     pub fn param_ids(&self) -> Vec<ParamId> {
@@ -317,6 +312,85 @@ impl TanhGaussianActor {
 
     pub fn scale_last(self, k: f32) -> TanhGaussianActor {
         TanhGaussianActor { net: self.net.scale_last(k), action_dim: self.action_dim }
+    }
+}
+
+/// log-density of actions under tanh(N(mean, e^log_std)), per row (see
+/// [`TanhGaussianActor::log_prob`]).
+pub fn squashed_log_prob(mean: Tensor<2>, log_std: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
+    let a = action.clamp(-0.999_999, 0.999_999);
+    let u = ((a.clone() + 1.0) / (a.neg() + 1.0)).log() * 0.5;
+    let z = (u.clone() - mean) / log_std.clone().exp();
+    let gaussian = (z.powi_scalar(2) * -0.5 - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln()).sum_dim(1);
+    let correction = ((u.clone() * -1.0 + std::f32::consts::LN_2) - softplus(u * -2.0)).sum_dim(1) * 2.0;
+    gaussian - correction
+}
+
+/// CAPS's acting networks (Chemingui et al. 2025): K policy heads on one trunk (a tanh-Gaussian
+/// actor with K·act means and log-stds, head k the k-th block), reward critics and cost critics.
+/// [`Self::select`] switches between the heads at every state: of the heads' mean actions, those
+/// whose pessimistic cost value (the larger cost critic) is within the state's cost threshold,
+/// the one with the highest reward value (the smaller reward critic); where none is, the one
+/// with the lowest cost value.
+#[derive(Module, Debug)]
+pub struct SwitchActor {
+    pub heads: TanhGaussianActor,
+    pub reward_q: QEnsemble,
+    pub cost_q: QEnsemble,
+    pub n_heads: usize,
+    pub action_dim: usize,
+}
+
+impl SwitchActor {
+    pub fn new(
+        obs: usize,
+        act: usize,
+        n_heads: usize,
+        hidden: &[usize],
+        critic_hidden: &[usize],
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Self {
+        Self {
+            heads: TanhGaussianActor::new(obs, n_heads * act, hidden, rng, device),
+            reward_q: QEnsemble::new(2, obs, act, critic_hidden, rng, device),
+            cost_q: QEnsemble::new(2, obs, act, critic_hidden, rng, device),
+            n_heads,
+            action_dim: act,
+        }
+    }
+
+    /// Head k's mean and log-std, [rows, act] each.
+    pub fn head(&self, obs: Tensor<2>, k: usize) -> (Tensor<2>, Tensor<2>) {
+        let (mean, log_std) = self.heads.mean_log_std(obs);
+        let ad = self.action_dim;
+        (mean.narrow(1, k * ad, ad), log_std.narrow(1, k * ad, ad))
+    }
+
+    /// Per row of normalized observations and its cost threshold, the switched action.
+    pub fn select(&self, obs: Tensor<2>, thresholds: &[f32]) -> Tensor<2> {
+        let [rows, _] = obs.dims();
+        let (ad, device) = (self.action_dim, obs.device());
+        let (means, _) = self.heads.mean_log_std(obs.clone());
+        let means = means.tanh();
+        let (mut actions, mut qr, mut qc) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..self.n_heads {
+            let a = means.clone().narrow(1, k * ad, ad);
+            qr.push(values(self.reward_q.min(obs.clone(), a.clone())));
+            qc.push(values(self.cost_q.max(obs.clone(), a.clone())));
+            actions.push(values(a));
+        }
+        let mut out = Vec::with_capacity(rows * ad);
+        for r in 0..rows {
+            let feasible = (0..self.n_heads).filter(|&k| qc[k][r] <= thresholds[r]);
+            let best = feasible.fold(None, |b: Option<usize>, k| match b {
+                Some(b) if qr[b][r] >= qr[k][r] => Some(b),
+                _ => Some(k),
+            });
+            let k = best.unwrap_or_else(|| (0..self.n_heads).fold(0, |b, k| if qc[k][r] < qc[b][r] { k } else { b }));
+            out.extend_from_slice(&actions[k][r * ad..(r + 1) * ad]);
+        }
+        tensor2(out, rows, ad, &device)
     }
 }
 
@@ -444,6 +518,28 @@ pub enum Actor {
         net: BcqSelectActor,
         phi: f32,
     },
+    /// CAPS switching between its heads. Its input is the raw observation and a cost threshold
+    /// (the `cost-threshold` wrapper's), so it normalizes the observation part itself.
+    Switch {
+        net: SwitchActor,
+        normalizer: Normalizer,
+    },
+}
+
+impl Actor {
+    /// A switch's action for rows of [raw observation, cost threshold].
+    fn switch(net: &SwitchActor, normalizer: &Normalizer, input: Tensor<2>) -> Tensor<2> {
+        let [rows, width] = input.dims();
+        let device = input.device();
+        let raw = values(input);
+        let od = width - 1;
+        let (mut obs, mut thresholds) = (Vec::with_capacity(rows * od), Vec::with_capacity(rows));
+        for row in raw.chunks(width) {
+            normalizer.apply(&row[..od], &mut obs);
+            thresholds.push(row[od]);
+        }
+        net.select(tensor2(obs, rows, od, &device), &thresholds)
+    }
 }
 
 impl Actor {
@@ -452,6 +548,7 @@ impl Actor {
             Actor::Gaussian(a) => a.mean_action(obs),
             Actor::Bcq { net, phi } => net.mean_action(obs, *phi),
             Actor::BcqSelect { net, phi } => net.select(obs, *phi),
+            Actor::Switch { net, normalizer } => Self::switch(net, normalizer, obs),
         }
     }
 
@@ -470,6 +567,7 @@ impl Actor {
             }
             Actor::Bcq { net, phi } => (net.mean_action(obs, *phi), None),
             Actor::BcqSelect { net, phi } => (net.select(obs, *phi), None),
+            Actor::Switch { net, normalizer } => (Self::switch(net, normalizer, obs), None),
         }
     }
 
@@ -477,7 +575,7 @@ impl Actor {
     pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Option<Tensor<2>> {
         match self {
             Actor::Gaussian(a) => Some(a.log_prob(obs, action)),
-            Actor::Bcq { .. } | Actor::BcqSelect { .. } => None,
+            Actor::Bcq { .. } | Actor::BcqSelect { .. } | Actor::Switch { .. } => None,
         }
     }
 }
