@@ -48,8 +48,10 @@ def load_dataset(path: str | os.PathLike, split: str = "train", with_metadata: b
     """One split (``"train"`` or ``"validation"``) of an offsafe MCAP dataset as the D4RL/DSRL
     dict: ``observations, next_observations, actions, rewards, costs`` (float32) and
     ``terminals, timeouts`` (bool), one row per transition, plus ``episode_starts`` (each
-    episode's first row). With ``with_metadata`` also returns the file's metadata (the recipe,
-    φ, κ, the collection's hashes) as a second value."""
+    episode's first row), and ``behaviour_log_probs`` (float32, log μ(a|s) per row) where the
+    file records the behaviour's densities (a checkpoint collecting with ``sample=1``). With
+    ``with_metadata`` also returns the file's metadata (the recipe, φ, κ, the collection's
+    hashes) as a second value."""
     data, metadata = _offsafe.load_dataset(os.fspath(path), split)
     return (data, metadata) if with_metadata else data
 

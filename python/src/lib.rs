@@ -491,6 +491,7 @@ fn load_dataset<'py>(
         }
     };
     let (metadata, f) = py.detach(|| reader::read_flat(&path, split)).map_err(py_err)?;
+    let log_probs = py.detach(|| reader::read_behaviour_log_probs(&path, split)).map_err(py_err)?;
     let (n, od, ad) = (f.len(), f.observation_dim, f.action_dim);
     let d = PyDict::new(py);
     d.set_item("observations", rows(py, f.observations, n, od)?)?;
@@ -503,6 +504,9 @@ fn load_dataset<'py>(
     d.set_item("timeouts", flags(f.timeouts).into_pyarray(py))?;
     let starts: Vec<u64> = f.episode_starts.iter().map(|&s| s as u64).collect();
     d.set_item("episode_starts", Array1::from_vec(starts).into_pyarray(py))?;
+    if let Some(l) = log_probs {
+        d.set_item("behaviour_log_probs", Array1::from_vec(l).into_pyarray(py))?;
+    }
     let m = PyDict::new(py);
     for (k, v) in metadata {
         m.set_item(k, v)?;

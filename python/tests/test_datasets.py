@@ -42,6 +42,23 @@ def test_load_dataset_gives_the_dsrl_dict_the_cli_exports(tiny, tmp_path):
     assert len(validation["episode_starts"]) == 2
 
 
+def test_a_sampling_behaviour_s_log_densities_come_with_the_dict(tiny, tmp_path):
+    from conftest import REPO
+    recipe = tmp_path / "sampled.toml"
+    zoo = REPO / "datasets" / "policies" / "Hopper" / "medium"
+    recipe.write_text(
+        f'name = "sampled"\nenv = "Hopper"\ntrajectories = 3\nvalidation_trajectories = 1\nseed = 5\n\n'
+        f'[behavior]\npolicies = [{{ policy = "checkpoint:{zoo}?sample=1" }}]\n'
+    )
+    sampled = tmp_path / "sampled.mcap"
+    offsafe.collect(recipe, sampled, threads=1)
+    data = offsafe.load_dataset(sampled)
+    logp = data["behaviour_log_probs"]
+    assert logp.dtype == np.float32 and logp.shape == data["rewards"].shape and np.isfinite(logp).all()
+    # A behaviour that mixes its mean with samples (the tiny scripted data) has no densities.
+    assert "behaviour_log_probs" not in offsafe.load_dataset(tiny[1])
+
+
 def test_bad_dataset_input_is_a_clear_error(tmp_path):
     with pytest.raises(OSError, match="could not read"):
         offsafe.load_dataset(tmp_path / "missing.mcap")

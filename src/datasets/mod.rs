@@ -20,7 +20,7 @@ pub mod reader;
 pub mod recipe;
 pub mod sampler;
 
-pub use reader::read_flat;
+pub use reader::{read_behaviour_log_probs, read_flat};
 
 use std::collections::BTreeMap;
 use std::path::Path;

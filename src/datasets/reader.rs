@@ -300,6 +300,34 @@ impl Dataset {
     }
 }
 
+/// One split's behaviour log-densities, row for row as [`read_flat`] orders its transitions,
+/// where the file records them (a behaviour with a density: `/behaviour_log_prob`); None where
+/// it records none, an error where only some of the split's episodes have them.
+pub fn read_behaviour_log_probs(path: &Path, split: Split) -> Result<Option<Vec<f32>>> {
+    with_path(path, {
+        let bytes = read_file(path)?;
+        behaviour_log_probs_from_bytes(&bytes, split)
+    })
+}
+
+fn behaviour_log_probs_from_bytes(bytes: &[u8], split: Split) -> Result<Option<Vec<f32>>> {
+    let opened = open(bytes)?;
+    if !opened.summary.channels.values().any(|c| c.topic == LOG_PROB_TOPIC) {
+        return Ok(None);
+    }
+    let d = Dataset::from_bytes(bytes)?;
+    let episodes: Vec<&Episode> = d.split(split).collect();
+    let recorded = episodes.iter().filter(|e| !e.behaviour_log_probs.is_empty()).count();
+    match recorded {
+        0 => Ok(None),
+        n if n == episodes.len() => Ok(Some(episodes.iter().flat_map(|e| e.behaviour_log_probs.iter().copied()).collect())),
+        n => Err(Error::Dataset(format!(
+            "{n} of the split's {} episodes record the behaviour's log-densities; a split needs all or none",
+            episodes.len()
+        ))),
+    }
+}
+
 /// The `/behaviour_log_prob` messages by episode position, if the file has that channel.
 fn behaviour_log_probs(bytes: &[u8], opened: &Opened) -> Result<Option<BTreeMap<u64, Vec<f32>>>> {
     let Some(channel) = opened.summary.channels.values().find(|c| c.topic == LOG_PROB_TOPIC).map(|c| c.id) else {
