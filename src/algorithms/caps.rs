@@ -31,6 +31,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::iql::expectile_step;
 use super::offline::{ActingInterface, OfflineAlgorithm, OfflineData, descend, episode_length, host, regress, scalar};
 use crate::envs::wrappers::WrapperSpec;
 use crate::nn::checkpoint::ActorKind;
@@ -110,24 +111,6 @@ pub fn head_weight(k: usize, heads: usize, w_reward: f32, w_cost: f32) -> f32 {
         k if k == heads - 1 => w_cost,
         k => w_reward + (2.0 * k as f32 / (heads - 1) as f32) * w_cost,
     }
-}
-
-/// An expectile regression step of `value` onto `target` (B × 1 each): the loss and the
-/// residual target − V(s).
-fn expectile_step(
-    opt: &mut ModuleOptimizer,
-    lr: f64,
-    value: Mlp,
-    obs: Tensor<2>,
-    target: Tensor<2>,
-    expectile: f64,
-) -> (Mlp, f64, Vec<f32>) {
-    let u = target - value.forward(obs);
-    let weight = u.clone().detach().lower_elem(0.0).float().neg().add_scalar(expectile).abs();
-    let loss = (weight * u.clone().powi_scalar(2)).mean();
-    let loss_value = scalar(loss.clone());
-    let residual = host(u.detach());
-    (descend(opt, lr, value, loss, None), loss_value, residual)
 }
 
 pub struct Caps {

@@ -14,6 +14,7 @@
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, ModuleOptimizer};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -65,6 +66,24 @@ impl Default for IqlConfig {
 /// The expectile loss mean |τ − 1[u < 0]|·u² of host residuals (for tests).
 pub fn expectile_loss(u: &[f32], tau: f32) -> f32 {
     u.iter().map(|&x| (tau - if x < 0.0 { 1.0 } else { 0.0 }).abs() * x * x).sum::<f32>() / u.len().max(1) as f32
+}
+
+/// An expectile regression step of `value` onto `target` (B × 1 each): the loss and the
+/// residual target − V(s).
+pub fn expectile_step(
+    opt: &mut ModuleOptimizer,
+    lr: f64,
+    value: Mlp,
+    obs: Tensor<2>,
+    target: Tensor<2>,
+    expectile: f64,
+) -> (Mlp, f64, Vec<f32>) {
+    let u = target - value.forward(obs);
+    let weight = u.clone().detach().lower_elem(0.0).float().neg().add_scalar(expectile).abs();
+    let loss = (weight * u.clone().powi_scalar(2)).mean();
+    let loss_value = scalar(loss.clone());
+    let residual = host(u.detach());
+    (descend(opt, lr, value, loss, None), loss_value, residual)
 }
 
 pub struct Iql {
@@ -120,12 +139,15 @@ impl OfflineAlgorithm for Iql {
 
         let b = data.batch(&idx, self.cfg.reward_scale, 1.0, false, &device);
         // V: expectile regression onto the target critics.
-        let u = q_target.clone() - self.value.forward(b.obs.clone());
-        let weight = u.clone().detach().lower_elem(0.0).float().neg().add_scalar(self.cfg.expectile).abs();
-        let v_loss = (weight * u.clone().powi_scalar(2)).mean();
-        let v_loss_value = scalar(v_loss.clone());
-        let adv = host(u.detach());
-        self.value = descend(&mut self.value_opt, self.cfg.value_lr, self.value.clone(), v_loss, None);
+        let (value, v_loss_value, adv) = expectile_step(
+            &mut self.value_opt,
+            self.cfg.value_lr,
+            self.value.clone(),
+            b.obs.clone(),
+            q_target,
+            self.cfg.expectile,
+        );
+        self.value = value;
 
         // Q onto r + γ V(s').
         let (critic, q_loss_value) =

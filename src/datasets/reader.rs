@@ -320,7 +320,9 @@ fn behaviour_log_probs_from_bytes(bytes: &[u8], split: Split) -> Result<Option<V
     let recorded = episodes.iter().filter(|e| !e.behaviour_log_probs.is_empty()).count();
     match recorded {
         0 => Ok(None),
-        n if n == episodes.len() => Ok(Some(episodes.iter().flat_map(|e| e.behaviour_log_probs.iter().copied()).collect())),
+        n if n == episodes.len() => {
+            Ok(Some(episodes.iter().flat_map(|e| e.behaviour_log_probs.iter().copied()).collect()))
+        }
         n => Err(Error::Dataset(format!(
             "{n} of the split's {} episodes record the behaviour's log-densities; a split needs all or none",
             episodes.len()
