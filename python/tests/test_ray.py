@@ -80,14 +80,17 @@ def test_a_grid_survives_a_killed_worker_and_resumes(tmp_path, ray_cluster):
     killed = {}
 
     def kill_one_worker():
-        # Once a cell has trained for a second, kill the Ray worker running it (its process dies
+        # Once a cell has trained a moment, kill the Ray worker running it (its process dies
         # with it); record whether that left a score behind.
         deadline = time.time() + 120
         seen = {}
         while time.time() < deadline and not killed:
             for pid, ppid, n in _cell_processes(exe):
                 seen.setdefault(pid, time.time())
-                if time.time() - seen[pid] > 1.0:
+                # Kill only once its training run has begun (on a loaded machine a second may
+                # not reach it), so the retry finds an unfinished run to restart.
+                started = (out / "cells" / cells[n]["hash"] / "run" / "run.json").exists()
+                if started and time.time() - seen[pid] > 0.5:
                     os.kill(ppid, signal.SIGKILL)
                     time.sleep(0.5)
                     cell_dir = out / "cells" / cells[n]["hash"]
