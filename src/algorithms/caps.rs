@@ -31,7 +31,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::iql::expectile_step;
+use super::iql::{cosine_lr, expectile_step};
 use super::offline::{ActingInterface, OfflineAlgorithm, OfflineData, descend, episode_length, host, regress, scalar};
 use crate::envs::wrappers::WrapperSpec;
 use crate::nn::checkpoint::ActorKind;
@@ -234,12 +234,8 @@ impl OfflineAlgorithm for Caps {
         }
         let pi_loss = pi_loss.expect("at least two heads");
         let pi_loss_value = scalar(pi_loss.clone());
-        let lr = if cfg.cosine_actor_lr {
-            let t = (self.updates as f64 / self.total_steps as f64).min(1.0);
-            cfg.actor_lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
-        } else {
-            cfg.actor_lr
-        };
+        let lr =
+            if cfg.cosine_actor_lr { cosine_lr(cfg.actor_lr, self.updates, self.total_steps) } else { cfg.actor_lr };
         self.heads = descend(&mut self.heads_opt, lr, self.heads.clone(), pi_loss, None);
         self.updates += 1;
         vec![

@@ -86,6 +86,12 @@ pub fn expectile_step(
     (descend(opt, lr, value, loss, None), loss_value, residual)
 }
 
+/// Cosine annealing of a learning rate from `base` at update 0 to 0 at `total`.
+pub fn cosine_lr(base: f64, update: u64, total: u64) -> f64 {
+    let t = (update as f64 / total.max(1) as f64).min(1.0);
+    base * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
 pub struct Iql {
     pub cfg: IqlConfig,
     actor: TanhGaussianActor,
@@ -162,8 +168,7 @@ impl OfflineAlgorithm for Iql {
         let pi_loss = (w * self.actor.log_prob(b.obs, b.actions)).mean().neg();
         let pi_loss_value = scalar(pi_loss.clone());
         let lr = if self.cfg.cosine_actor_lr {
-            let t = (self.updates as f64 / self.total_steps as f64).min(1.0);
-            self.cfg.actor_lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+            cosine_lr(self.cfg.actor_lr, self.updates, self.total_steps)
         } else {
             self.cfg.actor_lr
         };
