@@ -96,27 +96,24 @@ impl Network {
     /// The mean actions for rows of observations (n × the env's observation size), in one
     /// forward pass.
     fn mean_actions(&self, rows: &[f32], n: usize) -> Vec<f32> {
-        let width = rows.len() / n.max(1);
-        let mut buf = Vec::with_capacity(n * self.input_dim);
-        for row in rows.chunks(width.max(1)) {
-            self.normalizer.apply(&row[self.skip..], &mut buf);
-        }
-        values(self.actor.mean_action(tensor2(buf, n, self.input_dim, &base_device())))
+        values(self.actor.mean_action(self.inputs(rows, n)))
     }
-}
 
-impl Network {
     /// log π(a|s) for rows of observations and actions (n of each, row-major), in one forward
     /// pass; None where the actor has no density.
     fn log_probs(&self, rows: &[f32], actions: &[f32], n: usize) -> Option<Vec<f32>> {
+        let a = tensor2(actions.to_vec(), n, self.action_dim, &base_device());
+        self.actor.log_prob(self.inputs(rows, n), a).map(values)
+    }
+
+    /// Rows of raw observations as the actor's normalized input, [n, input_dim].
+    fn inputs(&self, rows: &[f32], n: usize) -> burn::tensor::Tensor<2> {
         let width = rows.len() / n.max(1);
         let mut buf = Vec::with_capacity(n * self.input_dim);
         for row in rows.chunks(width.max(1)) {
             self.normalizer.apply(&row[self.skip..], &mut buf);
         }
-        let device = base_device();
-        let o = tensor2(buf, n, self.input_dim, &device);
-        self.actor.log_prob(o, tensor2(actions.to_vec(), n, self.action_dim, &device)).map(values)
+        tensor2(buf, n, self.input_dim, &base_device())
     }
 }
 
