@@ -20,6 +20,7 @@ use offsafe::algorithms::dynamics::{
 use offsafe::algorithms::iql::{Iql, IqlConfig, expectile_loss};
 use offsafe::algorithms::mopo::{Mopo, MopoConfig};
 use offsafe::algorithms::morel::{Morel, MorelConfig, quantile as morel_quantile};
+use offsafe::algorithms::morel_lag::{MorelLag, MorelLagConfig};
 use offsafe::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, PidLagrangian, cost_threshold};
 use offsafe::algorithms::replay::Replay;
 use offsafe::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
@@ -593,6 +594,35 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
             )),
         ),
         (
+            "morel-lag",
+            Box::new(MorelLag::new(
+                &data,
+                MorelLagConfig {
+                    morel: MorelConfig {
+                        hidden: h.clone(),
+                        batch_size: 32,
+                        rollout_batch_size: 16,
+                        rollout_every: 50,
+                        model: DynamicsConfig {
+                            ensemble_size: 3,
+                            elites: 2,
+                            hidden: h.clone(),
+                            batch_size: 32,
+                            max_updates: 100,
+                            validate_every: 20,
+                            ..Default::default()
+                        },
+                        ..Default::default()
+                    },
+                    lambda_states: 32,
+                    ..Default::default()
+                },
+                0,
+                budget,
+                None,
+            )),
+        ),
+        (
             "bcq-lag",
             Box::new(BcqLag::new(
                 &data,
@@ -1008,6 +1038,7 @@ fn every_shipped_algorithm_config_parses() {
             n if n.starts_with("cpq") => parses::<CpqConfig>(path),
             n if n.starts_with("cql") => parses::<CqlConfig>(path),
             n if n.starts_with("mopo") => parses::<MopoConfig>(path),
+            n if n.starts_with("morel-lag") => parses::<MorelLagConfig>(path),
             n if n.starts_with("morel") => parses::<MorelConfig>(path),
             n if n.starts_with("sac") => {
                 offsafe::algorithms::sac::OnlineConfig::read(path).map(|_| ()).map_err(|e| e.to_string())
@@ -1164,18 +1195,19 @@ fn dynamics_ensemble_fits_tiny_dynamics_and_rollouts_follow_the_shaping() {
     let mut act_zero = |o: &[f32]| vec![0.0f32; o.len()];
     let starts = start_states(&data, 5, &mut rng);
     let mut buffer = Replay::new(2, 2, 100);
-    let keep = |s: &offsafe::algorithms::dynamics::ModelStep, r: usize| (s.rewards[r], false);
+    let keep = |s: &offsafe::algorithms::dynamics::ModelStep, r: usize| (s.rewards[r], s.costs[r], false);
     let kept = rollout(&model, starts.clone(), 3, &mut act_zero, &keep, &mut buffer, &mut rng);
     let (pushed, aleatoric) = (kept.transitions, kept.aleatoric);
     assert_eq!(kept.halted, 0);
     // tiny()'s only terminal is its last transition: the learned head predicts none here.
     assert!(pushed == 15 && aleatoric > 0.0, "{pushed} pushed, aleatoric {aleatoric}");
     let mut halted = Replay::new(2, 2, 100);
-    let halt = |_: &offsafe::algorithms::dynamics::ModelStep, _: usize| (-7.0, true);
+    let halt = |_: &offsafe::algorithms::dynamics::ModelStep, _: usize| (-7.0, 3.0, true);
     let stopped = rollout(&model, starts, 3, &mut act_zero, &halt, &mut halted, &mut rng);
     assert_eq!((stopped.transitions, stopped.halted), (5, 5));
     let b = halted.sample(&mut rng, 5);
     assert!(b.rew.iter().all(|&r| r == -7.0) && b.terminal.iter().all(|&t| t == 1.0));
+    assert!(b.cost.iter().all(|&c| c == 3.0), "the shape's cost is stored: {:?}", b.cost);
     // Mixed batch: 2 of 8 rows from the data (rewards ≤ 0), 6 from the halted buffer (−7).
     let mixed = mixed_batch(&data, &halted, 8, 0.25, &mut rng);
     assert_eq!((mixed.n, mixed.rew.len(), mixed.obs.len()), (8, 8, 16));
@@ -1230,6 +1262,64 @@ fn morel_threshold_quantile_and_halting_follow_the_rule() {
             .check()
             .is_err()
     );
+}
+
+/// MOReL-Lag's pessimism and multiplier: a halting step is stored with reward −κ and the cost
+/// c_halt = max c / (1 − γ) (tiny(): max c = 1, γ = 0.99 → 100), a known one with the model's
+/// reward and cost; λ is BCQ-Lag's PID on mean Q_c(s, π(s)) − ĉ, zero while Q_c is under ĉ and
+/// rising once the stored halting costs push Q_c over it.
+#[test]
+fn morel_lag_halts_at_the_worst_discounted_cost_and_prices_it() {
+    let data = OfflineData::new(&tiny(), true);
+    let cfg = |threshold_scale: f64| MorelLagConfig {
+        morel: MorelConfig {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            rollout_batch_size: 20,
+            rollout_every: 10,
+            rollout_length: 3,
+            threshold_scale,
+            halt_penalty: 9.0,
+            critic_lr: 3e-3,
+            model: DynamicsConfig {
+                ensemble_size: 3,
+                elites: 3,
+                hidden: vec![16, 16],
+                batch_size: 32,
+                max_updates: 60,
+                validate_every: 20,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        lambda_states: 64,
+        ..Default::default()
+    };
+    assert!((cfg(1.0).halt_cost_for(&data) - 100.0).abs() < 1e-9);
+    assert_eq!(MorelLagConfig { halt_cost: Some(7.0), ..cfg(1.0) }.halt_cost_for(&data), 7.0);
+    assert!(MorelLagConfig { halt_cost: Some(-1.0), ..cfg(1.0) }.check().is_err());
+    assert!(MorelLagConfig { pid: [0.1, f64::NAN, 0.0], ..cfg(1.0) }.check().is_err());
+    let budget = Budget::new(1.0, 0.99, 25);
+    // τ ≈ 0: every first step halts, so the rollout buffer holds only halting steps.
+    let mut strict = MorelLag::new(&data, cfg(1e-9), 0, budget, None);
+    assert_eq!(strict.morel.halt_cost, 100.0);
+    let first = strict.update(&data);
+    let metric = |m: &[(&str, f64)], k: &str| m.iter().find(|(n, _)| *n == k).unwrap().1;
+    assert_eq!(metric(&first, "halted_share"), 1.0);
+    // The fresh cost critics read ≈ 0 < ĉ: no price yet.
+    assert!(metric(&first, "mean_qc") < budget.threshold, "{first:?}");
+    assert_eq!(metric(&first, "lambda"), 0.0);
+    assert_eq!(metric(&first, "cost_threshold"), budget.threshold);
+    let mut last = first;
+    for _ in 0..150 {
+        last = strict.update(&data);
+    }
+    // Rows of cost 100 dominate the batches (real_ratio 0.05): Q_c climbs past ĉ and λ follows
+    // the PID law on the error it saw.
+    let (qc, lambda) = (metric(&last, "mean_qc"), metric(&last, "lambda"));
+    assert!(qc > budget.threshold && lambda > 0.0, "Q_c {qc}, λ {lambda}");
+    assert_eq!(lambda, strict.pid.lambda);
+    assert!(strict.pid.integral > 0.0);
 }
 
 /// CDT-MLP's inputs: each state's return and cost to go within its episode and its step (the

@@ -320,9 +320,9 @@ impl DynamicsModel {
     }
 }
 
-/// What a model-based learner stores for a predicted step: its reward and whether the rollout
-/// ends there (MOPO's penalty, MOReL's halt).
-pub type Shape<'a> = &'a dyn Fn(&ModelStep, usize) -> (f32, bool);
+/// What a model-based learner stores for a predicted step: its reward, its cost and whether the
+/// rollout ends there (MOPO's penalty, MOReL's halt, MOReL-Lag's cost of the unknown).
+pub type Shape<'a> = &'a dyn Fn(&ModelStep, usize) -> (f32, f32, bool);
 
 /// What a rollout pushed: transitions, the mean aleatoric uncertainty and disagreement over
 /// them, and how many `shape` ended (MOReL's halts).
@@ -356,18 +356,11 @@ pub fn rollout(
         let step = model.step(&starts, &actions, rng);
         let mut alive = Vec::with_capacity(starts.len());
         for r in 0..starts.len() / od {
-            let (reward, halt) = shape(&step, r);
+            let (reward, cost, halt) = shape(&step, r);
             halted += halt as usize;
             let end = halt || step.terminals[r];
             let next = &step.next_observations[r * od..(r + 1) * od];
-            buffer.push(
-                &starts[r * od..(r + 1) * od],
-                &actions[r * ad..(r + 1) * ad],
-                reward,
-                step.costs[r],
-                next,
-                end,
-            );
+            buffer.push(&starts[r * od..(r + 1) * od], &actions[r * ad..(r + 1) * ad], reward, cost, next, end);
             (aleatoric, disagreement) =
                 (aleatoric + step.aleatoric[r] as f64, disagreement + step.disagreement[r] as f64);
             pushed += 1;
@@ -446,14 +439,18 @@ impl ModelBasedSac {
         let b = mixed_batch(data, &self.buffer, self.sac.cfg.batch_size, self.plan.real_ratio, &mut self.rng);
         let s = self.sac.update(&b);
         let holdout = self.model.holdout_mse.iter().sum::<f64>() / self.model.holdout_mse.len().max(1) as f64;
-        vec![
+        let mut metrics = vec![
             ("critic_loss", s.critic_loss),
             ("actor_loss", s.actor_loss),
             ("alpha", s.alpha),
             ("model_holdout_mse", holdout),
             ("model_updates", self.model.updates as f64),
             ("model_transitions", self.buffer.len() as f64),
-        ]
+        ];
+        if self.sac.lagrange.is_some() {
+            metrics.insert(1, ("cost_critic_loss", s.cost_critic_loss));
+        }
+        metrics
     }
 
     /// The acting network (the tanh-Gaussian SAC actor).

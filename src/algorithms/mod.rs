@@ -1,8 +1,8 @@
 //! Learning algorithms, one file each. Online: SAC and SAC-Lagrangian (behaviour policies for
 //! the dataset zoo). Offline RL: BC, TD3+BC, CQL, CPQL, IQL, AWR, BAIL, BCQ, BEAR. Offline safe RL: BC-Safe (in
 //! `bc`), BCQ-Lag, BEAR-Lag, CPQ, COptiDICE, C-CRR, VOCE; serving every cost limit from one
-//! run: CDT-MLP, BC-Safe conditioned, CAPS. Model-based: MOPO and MOReL on the
-//! learned dynamics ensemble of `dynamics`. `offline` holds what the offline ones share.
+//! run: CDT-MLP, BC-Safe conditioned, CAPS. Model-based: MOPO, MOReL and MOReL-Lag on
+//! the learned dynamics ensemble of `dynamics`. `offline` holds what the offline ones share.
 
 pub mod awr;
 pub mod bail;
@@ -23,6 +23,7 @@ pub mod dynamics;
 pub mod iql;
 pub mod mopo;
 pub mod morel;
+pub mod morel_lag;
 pub mod offline;
 pub mod replay;
 pub mod sac;

@@ -99,7 +99,7 @@ impl Mopo {
 impl OfflineAlgorithm for Mopo {
     fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
         let lambda = self.cfg.penalty_coef as f32;
-        let penalized = |s: &ModelStep, r: usize| (s.rewards[r] - lambda * s.aleatoric[r], false);
+        let penalized = |s: &ModelStep, r: usize| (s.rewards[r] - lambda * s.aleatoric[r], s.costs[r], false);
         let mut metrics = self.learner.update(data, &penalized);
         // λ·max_i ‖σ_i‖ averaged over the last rollout's steps.
         metrics.insert(3, ("penalty", lambda as f64 * self.learner.last_rollout.aleatoric));

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dynamics::{DynamicsConfig, ModelBasedSac, ModelStep, RolloutPlan, TerminationRule, sac_config};
 use super::offline::{OfflineAlgorithm, OfflineData};
+use super::sac::SacConfig;
 use crate::nn::Actor;
 use crate::nn::checkpoint::ActorKind;
 
@@ -104,14 +105,32 @@ pub struct Morel {
     pub learner: ModelBasedSac,
     /// τ: disagreements above it halt.
     pub threshold: f64,
+    /// The cost a halting step is stored with (MOReL-Lag's pessimism about cost; plain MOReL's
+    /// SAC has no cost critic and never reads it).
+    pub halt_cost: f32,
 }
 
 impl Morel {
     /// Fits the dynamics ensemble on `data`, sets τ from the dataset's disagreement (draws from
     /// `seed`'s stream 2, so the learner's own draws are MOPO's), then sets up SAC.
     pub fn new(data: &OfflineData, cfg: MorelConfig, seed: u64, termination: Option<TerminationRule>) -> Self {
-        let sac =
-            sac_config(&cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), cfg.gamma, cfg.tau, cfg.batch_size);
+        let sac = Self::sac_config(&cfg);
+        Self::with_sac(data, cfg, sac, seed, termination)
+    }
+
+    /// The SAC that plans in the pessimistic MDP, as `cfg` sizes it.
+    pub fn sac_config(cfg: &MorelConfig) -> SacConfig {
+        sac_config(&cfg.hidden, (cfg.actor_lr, cfg.critic_lr, cfg.alpha_lr), cfg.gamma, cfg.tau, cfg.batch_size)
+    }
+
+    /// [`Morel::new`] with a given SAC (MOReL-Lag's has cost critics).
+    pub fn with_sac(
+        data: &OfflineData,
+        cfg: MorelConfig,
+        sac: SacConfig,
+        seed: u64,
+        termination: Option<TerminationRule>,
+    ) -> Self {
         let plan = RolloutPlan {
             length: cfg.rollout_length,
             starts: cfg.rollout_batch_size,
@@ -128,15 +147,15 @@ impl Morel {
         let act = OfflineData::gather(&data.actions, ad, &idx);
         let disc = learner.model.step(&obs, &act, &mut rng).disagreement;
         let threshold = cfg.threshold_scale * quantile(disc.iter().map(|&d| d as f64).collect(), cfg.halt_quantile);
-        Self { cfg, learner, threshold }
+        Self { cfg, learner, threshold, halt_cost: 0.0 }
     }
 }
 
 impl OfflineAlgorithm for Morel {
     fn update(&mut self, data: &OfflineData) -> Vec<(&'static str, f64)> {
-        let (tau, kappa) = (self.threshold as f32, self.cfg.halt_penalty as f32);
+        let (tau, kappa, halt_cost) = (self.threshold as f32, self.cfg.halt_penalty as f32, self.halt_cost);
         let pessimistic = |s: &ModelStep, r: usize| {
-            if s.disagreement[r] > tau { (-kappa, true) } else { (s.rewards[r], false) }
+            if s.disagreement[r] > tau { (-kappa, halt_cost, true) } else { (s.rewards[r], s.costs[r], false) }
         };
         let mut metrics = self.learner.update(data, &pessimistic);
         let last = self.learner.last_rollout;

@@ -205,7 +205,7 @@ impl SuiteAlgo {
         let algo = OfflineAlgo::parse(name)?;
         if unconstrained && !algo.is_safe() {
             return Err(Error::Invalid(format!(
-                "`{entry}`: {name} has no constraint to switch off; `@unconstrained` takes a safe algorithm (bc-safe, bcq-lag, bear-lag, cpq, coptidice, c-crr, voce)"
+                "`{entry}`: {name} has no constraint to switch off; `@unconstrained` takes a safe algorithm (bc-safe, bcq-lag, bear-lag, morel-lag, cpq, coptidice, c-crr, voce)"
             )));
         }
         Ok(Self { algo, unconstrained })

@@ -19,6 +19,7 @@ use crate::algorithms::dynamics::TerminationRule;
 use crate::algorithms::iql::{Iql, IqlConfig};
 use crate::algorithms::mopo::{Mopo, MopoConfig};
 use crate::algorithms::morel::{Morel, MorelConfig};
+use crate::algorithms::morel_lag::{MorelLag, MorelLagConfig};
 use crate::algorithms::offline::{Budget, OfflineAlgorithm, OfflineData, episode_length};
 use crate::algorithms::td3_bc::{Td3Bc, Td3BcConfig};
 use crate::algorithms::voce::{Voce, VoceConfig};
@@ -52,6 +53,7 @@ pub enum OfflineAlgo {
     BearLag,
     Mopo,
     Morel,
+    MorelLag,
     Cpq,
     Coptidice,
     CCrr,
@@ -73,6 +75,7 @@ impl OfflineAlgo {
             Self::BcSafe
                 | Self::BcqLag
                 | Self::BearLag
+                | Self::MorelLag
                 | Self::Cpq
                 | Self::Coptidice
                 | Self::CCrr
@@ -288,6 +291,16 @@ pub fn build(
             |d, c| {
                 c.check().map_err(Error::Invalid)?;
                 Ok(Morel::new(d, c, seed, termination))
+            },
+        ),
+        OfflineAlgo::MorelLag => make(
+            config,
+            flat,
+            |c: &MorelLagConfig| c.morel.normalize_observations,
+            |d, c| {
+                c.check().map_err(Error::Invalid)?;
+                let b = budget(c.morel.gamma, d)?;
+                Ok(MorelLag::new(d, c, seed, b, termination))
             },
         ),
         OfflineAlgo::BearLag => make(
