@@ -59,6 +59,7 @@ fn rate(algo: &mut dyn OfflineAlgorithm, data: &OfflineData, min_secs: f64) -> f
 type Make = fn(&OfflineData) -> Box<dyn OfflineAlgorithm>;
 
 fn main() {
+    offsafe::alloc::keep_freed_pages();
     if std::env::args().any(|a| a == "--list") {
         return;
     }

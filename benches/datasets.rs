@@ -23,6 +23,7 @@ fn recipe(n: usize) -> Recipe {
 }
 
 fn main() {
+    offsafe::alloc::keep_freed_pages();
     if std::env::args().any(|a| a == "--list") {
         return; // `cargo test --benches` probes harness-less benches with --list
     }

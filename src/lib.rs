@@ -9,6 +9,7 @@
 //! - [`cli`]: the `offsafe` command line.
 
 pub mod algorithms;
+pub mod alloc;
 pub mod cli;
 pub mod datasets;
 pub mod envs;

@@ -12,6 +12,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    offsafe::alloc::keep_freed_pages();
     let cli = offsafe::cli::Cli::parse();
     if let Err(e) = offsafe::cli::run(cli) {
         eprintln!("error: {e}");
