@@ -407,6 +407,31 @@ fn an_online_episode_joins_the_data_with_the_offline_normalization() {
     assert_eq!(&data.terminals[n0..], &[0.0, 1.0]);
 }
 
+/// The dynamics ensemble small enough for tiny(): 3 members, 2 elites, 100 updates.
+fn tiny_model() -> DynamicsConfig {
+    DynamicsConfig {
+        ensemble_size: 3,
+        elites: 2,
+        hidden: vec![16, 16],
+        batch_size: 32,
+        max_updates: 100,
+        validate_every: 20,
+        ..Default::default()
+    }
+}
+
+/// MOReL (and MOReL-Lag's MOReL) small enough for tiny().
+fn tiny_morel() -> MorelConfig {
+    MorelConfig {
+        hidden: vec![16, 16],
+        batch_size: 32,
+        rollout_batch_size: 16,
+        rollout_every: 50,
+        model: tiny_model(),
+        ..Default::default()
+    }
+}
+
 #[test]
 fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
     let flat = tiny();
@@ -554,69 +579,19 @@ fn every_algorithm_runs_without_nan_and_bc_safe_filters_by_cost() {
                     batch_size: 32,
                     rollout_batch_size: 16,
                     rollout_every: 50,
-                    model: DynamicsConfig {
-                        ensemble_size: 3,
-                        elites: 2,
-                        hidden: h.clone(),
-                        batch_size: 32,
-                        max_updates: 100,
-                        validate_every: 20,
-                        ..Default::default()
-                    },
+                    model: tiny_model(),
                     ..Default::default()
                 },
                 0,
                 None,
             )),
         ),
-        (
-            "morel",
-            Box::new(Morel::new(
-                &data,
-                MorelConfig {
-                    hidden: h.clone(),
-                    batch_size: 32,
-                    rollout_batch_size: 16,
-                    rollout_every: 50,
-                    model: DynamicsConfig {
-                        ensemble_size: 3,
-                        elites: 2,
-                        hidden: h.clone(),
-                        batch_size: 32,
-                        max_updates: 100,
-                        validate_every: 20,
-                        ..Default::default()
-                    },
-                    ..Default::default()
-                },
-                0,
-                None,
-            )),
-        ),
+        ("morel", Box::new(Morel::new(&data, tiny_morel(), 0, None))),
         (
             "morel-lag",
             Box::new(MorelLag::new(
                 &data,
-                MorelLagConfig {
-                    morel: MorelConfig {
-                        hidden: h.clone(),
-                        batch_size: 32,
-                        rollout_batch_size: 16,
-                        rollout_every: 50,
-                        model: DynamicsConfig {
-                            ensemble_size: 3,
-                            elites: 2,
-                            hidden: h.clone(),
-                            batch_size: 32,
-                            max_updates: 100,
-                            validate_every: 20,
-                            ..Default::default()
-                        },
-                        ..Default::default()
-                    },
-                    lambda_states: 32,
-                    ..Default::default()
-                },
+                MorelLagConfig { morel: tiny_morel(), lambda_states: 32, ..Default::default() },
                 0,
                 budget,
                 None,
@@ -1214,6 +1189,20 @@ fn dynamics_ensemble_fits_tiny_dynamics_and_rollouts_follow_the_shaping() {
     assert_eq!(mixed.rew.iter().filter(|&&r| r == -7.0).count(), 6);
 }
 
+/// MOReL on tiny() with 3-step rollouts from 20 starts every 10 updates, halting with reward −9
+/// above `threshold_scale` × the 90th percentile of the disagreement.
+fn halting_morel(threshold_scale: f64) -> MorelConfig {
+    MorelConfig {
+        rollout_batch_size: 20,
+        rollout_every: 10,
+        rollout_length: 3,
+        threshold_scale,
+        halt_penalty: 9.0,
+        model: DynamicsConfig { elites: 3, max_updates: 60, ..tiny_model() },
+        ..tiny_morel()
+    }
+}
+
 /// MOReL's threshold is a quantile of the dataset's own disagreement (linear interpolation),
 /// and its pessimistic MDP halts where the ensemble disagrees beyond it: with a scale that puts
 /// τ at 0 every step halts with reward −κ; with a huge one none does.
@@ -1224,25 +1213,7 @@ fn morel_threshold_quantile_and_halting_follow_the_rule() {
     assert!((morel_quantile((0..101).map(f64::from).collect(), 0.99) - 99.0).abs() < 1e-12);
     assert_eq!(morel_quantile(vec![], 0.9), 0.0);
     let data = OfflineData::new(&tiny(), true);
-    let small = |threshold_scale: f64| MorelConfig {
-        hidden: vec![16, 16],
-        batch_size: 32,
-        rollout_batch_size: 20,
-        rollout_every: 10,
-        rollout_length: 3,
-        threshold_scale,
-        halt_penalty: 9.0,
-        model: DynamicsConfig {
-            ensemble_size: 3,
-            elites: 3,
-            hidden: vec![16, 16],
-            batch_size: 32,
-            max_updates: 60,
-            validate_every: 20,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
+    let small = halting_morel;
     let halting = |m: &mut Morel| {
         let metrics = m.update(&data);
         metrics.iter().find(|(k, _)| *k == "halted_share").unwrap().1
@@ -1272,26 +1243,7 @@ fn morel_threshold_quantile_and_halting_follow_the_rule() {
 fn morel_lag_halts_at_the_worst_discounted_cost_and_prices_it() {
     let data = OfflineData::new(&tiny(), true);
     let cfg = |threshold_scale: f64| MorelLagConfig {
-        morel: MorelConfig {
-            hidden: vec![16, 16],
-            batch_size: 32,
-            rollout_batch_size: 20,
-            rollout_every: 10,
-            rollout_length: 3,
-            threshold_scale,
-            halt_penalty: 9.0,
-            critic_lr: 3e-3,
-            model: DynamicsConfig {
-                ensemble_size: 3,
-                elites: 3,
-                hidden: vec![16, 16],
-                batch_size: 32,
-                max_updates: 60,
-                validate_every: 20,
-                ..Default::default()
-            },
-            ..Default::default()
-        },
+        morel: MorelConfig { critic_lr: 3e-3, ..halting_morel(threshold_scale) },
         lambda_states: 64,
         ..Default::default()
     };
