@@ -1236,25 +1236,26 @@ fn morel_threshold_quantile_and_halting_follow_the_rule() {
 }
 
 /// MOReL-Lag's pessimism and multiplier: a halting step is stored with reward −κ and the cost
-/// c_halt = max c / (1 − γ) (tiny(): max c = 1, γ = 0.99 → 100), a known one with the model's
-/// reward and cost; λ is BCQ-Lag's PID on mean Q_c(s, π(s)) − ĉ, zero while Q_c is under ĉ and
-/// rising once the stored halting costs push Q_c over it.
+/// c_halt (default: the data's largest per-step cost, 1 in tiny(); 40 here), a known one with
+/// the model's reward and cost; λ is BCQ-Lag's PID on mean Q_c(s, π(s)) − ĉ, zero while Q_c is
+/// under ĉ and rising once the stored halting costs push Q_c over it.
 #[test]
-fn morel_lag_halts_at_the_worst_discounted_cost_and_prices_it() {
+fn morel_lag_halts_at_the_worst_step_cost_and_prices_it() {
     let data = OfflineData::new(&tiny(), true);
     let cfg = |threshold_scale: f64| MorelLagConfig {
         morel: MorelConfig { critic_lr: 3e-3, ..halting_morel(threshold_scale) },
+        halt_cost: Some(40.0),
         lambda_states: 64,
         ..Default::default()
     };
-    assert!((cfg(1.0).halt_cost_for(&data) - 100.0).abs() < 1e-9);
+    assert_eq!(MorelLagConfig { halt_cost: None, ..cfg(1.0) }.halt_cost_for(&data), 1.0);
     assert_eq!(MorelLagConfig { halt_cost: Some(7.0), ..cfg(1.0) }.halt_cost_for(&data), 7.0);
     assert!(MorelLagConfig { halt_cost: Some(-1.0), ..cfg(1.0) }.check().is_err());
     assert!(MorelLagConfig { pid: [0.1, f64::NAN, 0.0], ..cfg(1.0) }.check().is_err());
     let budget = Budget::new(1.0, 0.99, 25);
     // τ ≈ 0: every first step halts, so the rollout buffer holds only halting steps.
     let mut strict = MorelLag::new(&data, cfg(1e-9), 0, budget, None);
-    assert_eq!(strict.morel.halt_cost, 100.0);
+    assert_eq!(strict.morel.halt_cost, 40.0);
     let first = strict.update(&data);
     let metric = |m: &[(&str, f64)], k: &str| m.iter().find(|(n, _)| *n == k).unwrap().1;
     assert_eq!(metric(&first, "halted_share"), 1.0);
@@ -1266,7 +1267,7 @@ fn morel_lag_halts_at_the_worst_discounted_cost_and_prices_it() {
     for _ in 0..150 {
         last = strict.update(&data);
     }
-    // Rows of cost 100 dominate the batches (real_ratio 0.05): Q_c climbs past ĉ and λ follows
+    // Rows of cost 40 dominate the batches (real_ratio 0.05): Q_c climbs past ĉ and λ follows
     // the PID law on the error it saw.
     let (qc, lambda) = (metric(&last, "mean_qc"), metric(&last, "lambda"));
     assert!(qc > budget.threshold && lambda > 0.0, "Q_c {qc}, λ {lambda}");

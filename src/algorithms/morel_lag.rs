@@ -2,13 +2,15 @@
 //! SAC-Lagrangian. The dynamics ensemble already predicts each step's cost, so the model's
 //! rollouts carry it; the unknown-state detector is pessimistic about cost as about reward:
 //!   (r̃, c̃)(s, a) = (−κ, c_halt) and terminal   if disc(s, a) > τ;   (r̂, ĉ)(s, a) otherwise
-//! with c_halt = max_t c_t / (1 − γ) by default, the discounted cost of staying at the data's
-//! worst per-step cost for ever. The actor minimizes α·log π − min Q + λ·Q_c (SAC-Lag's loss),
+//! with c_halt = max_t c_t by default, the data's worst per-step cost. The actor minimizes α·log π − min Q + λ·Q_c (SAC-Lag's loss),
 //! and λ is the PID multiplier of BCQ-Lag and VOCE on the batch's dataset states:
 //!   λ = PID(mean_s Q_c(s, π(s)) − ĉ),   ĉ = κ(1 − γ^L) / (L(1 − γ))
 //! Chosen: λ is controlled on states drawn from the dataset (not the model's), where Q_c is
-//! trained on real costs; DSRL has no model-based baseline, so this is our own composition of
-//! MOReL and the Lagrangian family.
+//! trained on real costs; c_halt is one step's worst cost, not max_t c_t / (1 − γ) (the worst
+//! cost for ever): that larger one made Q_c measure the model's uncertainty rather than the
+//! task's cost, and λ grew into the hundreds while the policy still overspent
+//! (results/offline-safe-navigation.md). DSRL has no model-based baseline, so this is our own
+//! composition of MOReL and the Lagrangian family.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -23,8 +25,7 @@ use crate::nn::checkpoint::ActorKind;
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct MorelLagConfig {
-    /// The cost a halting step is stored with; unset: the dataset's largest per-step cost
-    /// divided by 1 − γ.
+    /// The cost a halting step is stored with; unset: the dataset's largest per-step cost.
     pub halt_cost: Option<f64>,
     /// PID gains (K_P, K_I, K_D) of the multiplier.
     pub pid: [f64; 3],
@@ -61,12 +62,9 @@ impl MorelLagConfig {
         self.morel.check()
     }
 
-    /// c_halt for `data`: the configured one, or max_t c_t / (1 − γ).
+    /// c_halt for `data`: the configured one, or max_t c_t.
     pub fn halt_cost_for(&self, data: &OfflineData) -> f64 {
-        self.halt_cost.unwrap_or_else(|| {
-            let worst = data.costs.iter().fold(0.0f32, |m, &c| m.max(c)) as f64;
-            worst / (1.0 - self.morel.gamma).max(1e-6)
-        })
+        self.halt_cost.unwrap_or_else(|| data.costs.iter().fold(0.0f32, |m, &c| m.max(c)) as f64)
     }
 }
 
