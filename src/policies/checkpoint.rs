@@ -117,17 +117,16 @@ impl Network {
     }
 }
 
-/// How a loaded checkpoint acts: its network through its wrappers, or the Recovery RL pair.
+/// How a loaded checkpoint acts: its network through its wrappers, or the Recovery RL pair
+/// (with the recovery policy's header).
 enum Acting {
     Single(Box<ActingThrough<Network>>),
-    Pair(Box<HandOver<ActingThrough<Network>, ActingThrough<Network>>>),
+    Pair(Box<HandOver<ActingThrough<Network>, ActingThrough<Network>>>, Box<PolicyHeader>),
 }
 
 pub struct CheckpointPolicy {
     pub header: PolicyHeader,
     acting: Acting,
-    /// The recovery policy's header, for a pair.
-    recovery: Option<PolicyHeader>,
 }
 
 impl CheckpointPolicy {
@@ -135,7 +134,7 @@ impl CheckpointPolicy {
     pub fn from_parts(header: PolicyHeader, actor: impl Into<Actor>) -> Self {
         let acting =
             Acting::Single(Box::new(ActingThrough::new(Network::new(&header, actor.into()), &header.wrappers)));
-        Self { header, acting, recovery: None }
+        Self { header, acting }
     }
 
     pub fn load(dir: &Path) -> Result<Self> {
@@ -154,13 +153,16 @@ impl CheckpointPolicy {
         }
         let first = ActingThrough::new(Network::new(&header, actor), &header.wrappers);
         let second = ActingThrough::new(Network::new(&h, a), &h.wrappers);
-        Ok(Self { header, acting: Acting::Pair(Box::new(HandOver::new(first, second, above))), recovery: Some(h) })
+        Ok(Self { header, acting: Acting::Pair(Box::new(HandOver::new(first, second, above)), Box::new(h)) })
     }
 
     /// The recovery policy's header, if this is a pair (the recovery policy acts once the
     /// episode's cost passes `recovery_above_cost`).
     pub fn recovery(&self) -> Option<&PolicyHeader> {
-        self.recovery.as_ref()
+        match &self.acting {
+            Acting::Single(_) => None,
+            Acting::Pair(_, h) => Some(h),
+        }
     }
 
     /// The action for one observation of the plain env, for a caller that steps the env itself
@@ -212,7 +214,7 @@ impl CheckpointPolicy {
     pub fn set_sample_probability(&mut self, p: f64) {
         match &mut self.acting {
             Acting::Single(a) => a.inner.sample_probability = p,
-            Acting::Pair(pair) => {
+            Acting::Pair(pair, _) => {
                 pair.first.inner.sample_probability = p;
                 pair.second.inner.sample_probability = p;
             }
@@ -224,7 +226,7 @@ impl CheckpointPolicy {
     pub fn condition_on(&mut self, cost_limit: f64) -> Result<()> {
         let conditioned = match &mut self.acting {
             Acting::Single(a) => a.condition_on(cost_limit),
-            Acting::Pair(_) => false,
+            Acting::Pair(..) => false,
         };
         if !conditioned {
             return Err(Error::Invalid(format!(
@@ -242,9 +244,8 @@ impl CheckpointPolicy {
         let recovery_dir = dir.join(checkpoint::RECOVERY);
         match &mut self.acting {
             Acting::Single(a) => check_network(&mut a.inner, &self.header, env, dir),
-            Acting::Pair(pair) => {
+            Acting::Pair(pair, h) => {
                 check_network(&mut pair.first.inner, &self.header, env, dir)?;
-                let h = self.recovery.as_ref().expect("a pair has the recovery header");
                 check_network(&mut pair.second.inner, h, env, &recovery_dir)
             }
         }
@@ -273,14 +274,14 @@ impl Policy for CheckpointPolicy {
     fn reset(&mut self, seed: u64) {
         match &mut self.acting {
             Acting::Single(a) => a.reset(seed),
-            Acting::Pair(p) => p.reset(seed),
+            Acting::Pair(p, _) => p.reset(seed),
         }
     }
 
     fn act(&mut self, env: &dyn Env, observation: &[f32]) -> Vec<f32> {
         match &mut self.acting {
             Acting::Single(a) => a.act(env, observation),
-            Acting::Pair(p) => p.act(env, observation),
+            Acting::Pair(p, _) => p.act(env, observation),
         }
     }
 
