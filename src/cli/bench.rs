@@ -117,6 +117,12 @@ fn suite_text(spec: &str) -> Result<(String, Option<PathBuf>)> {
     })
 }
 
+/// The folder an embedded benchmark's relative paths start from, when `text` is that embedded
+/// benchmark's own (`name` and text both match); `None` for any other text.
+pub(super) fn embedded_base(name: &str, text: &str) -> Option<Option<PathBuf>> {
+    EMBEDDED_SUITES.iter().find(|(n, t)| *n == name && *t == text).and_then(|(n, _)| suite_text(n).ok()).map(|x| x.1)
+}
+
 impl Suite {
     /// Parses and checks a suite file's text (`source` names it in errors).
     fn parse(source: &str, text: &str) -> Result<Self> {

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use serde::Deserialize;
 
-use super::bench::{BenchArgs, check_bench_folder, load_recipe};
+use super::bench::{BenchArgs, check_bench_folder, embedded_base, load_recipe};
 use super::train::{OfflineAlgo, TrainArgs, train};
 use crate::datasets::Split;
 use crate::datasets::recipe::Recipe;
@@ -484,7 +484,7 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
         return Ok(());
     }
     let out = a.out.join("leaderboard");
-    let said = report(&a.out, &out)?;
+    let said = report_from(&a.out, &out, base)?;
     println!("{said}");
     Ok(())
 }
@@ -523,10 +523,7 @@ fn checked_submission(
     seed: u64,
     cost_limit: Option<f64>,
 ) -> Result<(SubmissionPlan, crate::datasets::Dataset)> {
-    let bench_path = dir.join("benchmark.toml");
-    let text = std::fs::read_to_string(&bench_path)
-        .map_err(|e| Error::Io { path: bench_path.display().to_string(), source: e })?;
-    let bench = Benchmark::parse(&bench_path.display().to_string(), &text)?;
+    let (_, bench) = read_benchmark(dir)?;
     let bad = |m: String| Err(Error::Invalid(format!("submission to {}: {m}", dir.display())));
     let Some(t) = bench.track.iter().find(|t| t.name == track) else {
         let names: Vec<&str> = bench.track.iter().map(|t| t.name.as_str()).collect();
@@ -805,13 +802,48 @@ fn check_one_cell_per_seed(cells_dir: &Path, cells: &[CellScore]) -> Result<()> 
     Ok(())
 }
 
+/// The hashes of every cell that the benchmark's recipes and configs (paths relative to `base`)
+/// give with this binary, or why they cannot be read from here.
+fn current_cells(bench: &Benchmark, dir: &Path, base: Option<&Path>) -> Result<std::collections::BTreeSet<String>> {
+    let every = BenchArgs {
+        suite: String::new(),
+        tracks: None,
+        out: dir.to_path_buf(),
+        seeds: None,
+        recipes: None,
+        algorithms: None,
+        cost_limits: None,
+        jobs: 1,
+        final_episodes: None,
+        collect_only: false,
+        list_cells: false,
+        cell: None,
+    };
+    Ok(planned_cells(bench, &every, base)?.into_iter().map(|c| c.hash).collect())
+}
+
 /// Reads `dir`'s benchmark file and finished cells and writes each track's `<track>.md`,
-/// `<track>.csv` and `<track>.svg` to `out`; returns what it wrote.
+/// `<track>.csv` and `<track>.svg` to `out`; returns what it wrote. The benchmark's relative
+/// paths start from the repository's `datasets/benchmark` for the embedded v1 (run from the
+/// repository root), else from `dir`.
 pub fn report(dir: &Path, out: &Path) -> Result<String> {
+    let (text, bench) = read_benchmark(dir)?;
+    let base = embedded_base(&bench.name, &text).unwrap_or_else(|| Some(dir.to_path_buf()));
+    report_from(dir, out, base.as_deref())
+}
+
+/// `dir/benchmark.toml`'s text, and the benchmark it holds.
+fn read_benchmark(dir: &Path) -> Result<(String, Benchmark)> {
     let bench_path = dir.join("benchmark.toml");
     let text = std::fs::read_to_string(&bench_path)
         .map_err(|e| Error::Io { path: bench_path.display().to_string(), source: e })?;
     let bench = Benchmark::parse(&bench_path.display().to_string(), &text)?;
+    Ok((text, bench))
+}
+
+/// [`report`], the benchmark's relative paths starting from `base`.
+fn report_from(dir: &Path, out: &Path, base: Option<&Path>) -> Result<String> {
+    let (text, bench) = read_benchmark(dir)?;
     let grids = bench.grids()?;
     let mut cells = Vec::new();
     let cells_dir = dir.join("cells");
@@ -829,6 +861,22 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
     let before = cells.len();
     cells.retain(|c| c.submitted || budget(c).is_none_or(|s| s == c.steps));
     let other_budget = before - cells.len();
+    // A cell whose hash the benchmark's current recipes, configs and binary no longer give was
+    // made under another of them (a config edited since): not this benchmark's, so left out.
+    let mut stale = Vec::new();
+    let unchecked = match current_cells(&bench, dir, base) {
+        Ok(current) => {
+            cells.retain(|c| {
+                let keep = c.submitted || current.contains(&c.cell);
+                if !keep {
+                    stale.push(c.cell.clone());
+                }
+                keep
+            });
+            None
+        }
+        Err(e) => Some(e.to_string()),
+    };
     check_one_cell_per_seed(&cells_dir, &cells)?;
     let refs = ReferenceScores::embedded()?;
     std::fs::create_dir_all(out).map_err(|e| Error::Write { path: out.display().to_string(), source: e })?;
@@ -863,6 +911,18 @@ pub fn report(dir: &Path, out: &Path) -> Result<String> {
     }
     if other_budget > 0 {
         said.push(format!("{other_budget} cells trained for another budget than their track's `steps` left out"));
+    }
+    if let Some(first) = stale.first() {
+        said.push(format!(
+            "{} cells made under another recipe, config or binary than the benchmark's current ones left out ({first}{}; `offsafe bench --list-cells` names the current cells)",
+            stale.len(),
+            if stale.len() > 1 { ", …" } else { "" }
+        ));
+    }
+    if let Some(why) = unchecked {
+        said.push(format!(
+            "cells not checked against the benchmark's recipes and configs, which cannot be read from here ({why}): a cell made under an edited config is scored as if current"
+        ));
     }
     said.push(format!(
         "{} cells took {:.0} s in all (each on one worker); wrote {}",
