@@ -19,9 +19,14 @@ fn fresh_dir(tag: &str) -> PathBuf {
 
 /// A two-cell benchmark: BC and BC-Safe on the quick Walker2d data, one seed, a few episodes.
 fn smoke_file(dir: &Path, steps: u64) -> PathBuf {
+    smoke_file_with(dir, steps, "")
+}
+
+/// [`smoke_file`] with `extra` lines in its track (e.g. `configs = …`).
+fn smoke_file_with(dir: &Path, steps: u64, extra: &str) -> PathBuf {
     let recipe = std::fs::canonicalize("datasets/quick-walker2d.toml").unwrap();
     let text = format!(
-        "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 5\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"bc\", \"bc-safe\"]\nsteps = {steps}\neval_every = 100\ncost_limits = [40.0]\n",
+        "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 5\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"bc\", \"bc-safe\"]\nsteps = {steps}\neval_every = 100\ncost_limits = [40.0]\n{extra}",
         recipe.to_str().unwrap()
     );
     let p = dir.join(format!("smoke-{steps}.toml"));
@@ -39,7 +44,7 @@ fn at_once(a: &[&str], b: &[&str]) -> (std::process::Output, std::process::Outpu
     })
 }
 
-fn err_of(o: &std::process::Output) -> String {
+fn err(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()
 }
 
@@ -236,35 +241,35 @@ fn the_report_leaves_out_a_stale_cell_or_refuses_it_beside_the_current_one() {
     let score = std::fs::read_to_string(first.join("score.json")).unwrap();
     std::fs::write(dir.join("cells").join(&current).join("score.json"), &score).unwrap();
     let (d, b) = (dir.to_str().unwrap().to_string(), dir.join("board").to_str().unwrap().to_string());
-    let (ok, stdout, err) = offsafe(&["report", &d, "--out", &b]);
-    assert!(ok, "one cell reports: {err}");
+    // The report run away from the repository root, where v1's recipes and configs are not.
+    let away = || {
+        Command::new(env!("CARGO_BIN_EXE_offsafe"))
+            .args(["report", &d, "--out", &b])
+            .current_dir(&dir)
+            .output()
+            .unwrap()
+    };
+    let (ok, stdout, stderr) = offsafe(&["report", &d, "--out", &b]);
+    assert!(ok, "one cell reports: {stderr}");
     assert!(!stdout.contains("left out") && !stdout.contains("not checked"), "{stdout}");
     let stale = "00000000000000ff";
     std::fs::create_dir_all(dir.join("cells").join(stale)).unwrap();
     std::fs::write(dir.join("cells").join(stale).join("score.json"), score.replace(&current, stale)).unwrap();
-    let (ok, stdout, err) = offsafe(&["report", &d, "--out", &b]);
-    assert!(ok, "{err}");
+    let (ok, stdout, stderr) = offsafe(&["report", &d, "--out", &b]);
+    assert!(ok, "{stderr}");
     assert!(
         stdout.contains("1 cells made under another recipe, config or binary than the benchmark's current ones left out (00000000000000ff;"),
         "{stdout}"
     );
-    let away = Command::new(env!("CARGO_BIN_EXE_offsafe"))
-        .args(["report", &d, "--out", &b])
-        .current_dir(&dir)
-        .output()
-        .unwrap();
-    assert!(!away.status.success(), "two cells for one seed must be refused");
-    let e = err_of(&away);
+    let refused = away();
+    assert!(!refused.status.success(), "two cells for one seed must be refused");
+    let e = err(&refused);
     assert!(e.contains(&current) && e.contains(stale) && e.contains("stale"), "{e}");
     std::fs::remove_dir_all(dir.join("cells").join(stale)).unwrap();
-    let away = Command::new(env!("CARGO_BIN_EXE_offsafe"))
-        .args(["report", &d, "--out", &b])
-        .current_dir(&dir)
-        .output()
-        .unwrap();
-    let out = String::from_utf8_lossy(&away.stdout);
+    let lone = away();
+    let out = String::from_utf8_lossy(&lone.stdout);
     assert!(
-        away.status.success() && out.contains("cells not checked against the benchmark's recipes and configs"),
+        lone.status.success() && out.contains("cells not checked against the benchmark's recipes and configs"),
         "{out}"
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -276,19 +281,9 @@ fn the_report_leaves_out_a_stale_cell_or_refuses_it_beside_the_current_one() {
 fn a_config_edited_after_its_cells_finished_leaves_them_out() {
     let dir = fresh_dir("edited");
     let out = dir.join("out");
-    let recipe = std::fs::canonicalize("datasets/quick-walker2d.toml").unwrap();
     let config = dir.join("bc.toml");
     std::fs::write(&config, "batch_size = 64\n").unwrap();
-    let suite = dir.join("suite.toml");
-    std::fs::write(
-        &suite,
-        format!(
-            "name = \"smoke\"\nprotocol = \"offsafe-benchmark-1\"\nseeds = [0]\neval_episodes = 5\nsmoke = true\n\n[[track]]\nname = \"tiny\"\ntitle = \"Smoke track\"\nrecipes = [{:?}]\nalgorithms = [\"bc\", \"bc-safe\"]\nsteps = 100\neval_every = 100\ncost_limits = [40.0]\nconfigs = {{ bc = {:?} }}\n",
-            recipe.to_str().unwrap(),
-            config.to_str().unwrap()
-        ),
-    )
-    .unwrap();
+    let suite = smoke_file_with(&dir, 100, &format!("configs = {{ bc = {:?} }}\n", config.to_str().unwrap()));
     let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
     let (ok, stdout, err) = offsafe(&["bench", "--suite", s, "--out", o]);
     assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{err}");
@@ -370,9 +365,9 @@ fn job_array_tasks_started_together_share_the_collection() {
         &["bench", "--suite", s, "--out", o, "--cell", "0", "--jobs", "1"],
         &["bench", "--suite", s, "--out", o, "--cell", "1", "--jobs", "1"],
     );
-    assert!(a.status.success() && b.status.success(), "{}\n{}", err_of(&a), err_of(&b));
-    let collections = [&a, &b].iter().map(|o| err_of(o).matches("collecting quick-walker2d").count()).sum::<usize>();
-    assert_eq!(collections, 1, "collected once: {}\n{}", err_of(&a), err_of(&b));
+    assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
+    let collections = [&a, &b].iter().map(|o| err(o).matches("collecting quick-walker2d").count()).sum::<usize>();
+    assert_eq!(collections, 1, "collected once: {}\n{}", err(&a), err(&b));
     let (ok, stdout, _) = offsafe(&["report", o]);
     assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -388,11 +383,11 @@ fn two_benches_on_one_folder_train_each_cell_once() {
     let (s, o) = (suite.to_str().unwrap(), out.to_str().unwrap());
     let both = ["bench", "--suite", s, "--out", o, "--jobs", "1"];
     let (a, b) = at_once(&both, &both);
-    assert!(a.status.success() && b.status.success(), "{}\n{}", err_of(&a), err_of(&b));
+    assert!(a.status.success() && b.status.success(), "{}\n{}", err(&a), err(&b));
     let log = std::fs::read_to_string(out.join("bench.log")).unwrap();
     assert_eq!(log.matches("scored: ").count(), 2, "each of the 2 cells scored once: {log}");
-    let skipped = [&a, &b].iter().map(|o| err_of(o).matches("skipping").count()).sum::<usize>();
-    assert!(skipped >= 1, "{}\n{}", err_of(&a), err_of(&b));
+    let skipped = [&a, &b].iter().map(|o| err(o).matches("skipping").count()).sum::<usize>();
+    assert!(skipped >= 1, "{}\n{}", err(&a), err(&b));
     let (ok, stdout, _) = offsafe(&["report", o]);
     assert!(ok && stdout.contains("tiny: 2 cells, 2 rows, 0 incomplete"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);

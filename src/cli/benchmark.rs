@@ -484,7 +484,7 @@ pub fn run(registry: &Registry, a: &BenchArgs, text: &str, source: &str, base: O
         return Ok(());
     }
     let out = a.out.join("leaderboard");
-    let said = report_from(&a.out, &out, base)?;
+    let said = report_from(&a.out, &out, text, &bench, base)?;
     println!("{said}");
     Ok(())
 }
@@ -829,7 +829,7 @@ fn current_cells(bench: &Benchmark, dir: &Path, base: Option<&Path>) -> Result<s
 pub fn report(dir: &Path, out: &Path) -> Result<String> {
     let (text, bench) = read_benchmark(dir)?;
     let base = embedded_base(&bench.name, &text).unwrap_or_else(|| Some(dir.to_path_buf()));
-    report_from(dir, out, base.as_deref())
+    report_from(dir, out, &text, &bench, base.as_deref())
 }
 
 /// `dir/benchmark.toml`'s text, and the benchmark it holds.
@@ -841,9 +841,9 @@ fn read_benchmark(dir: &Path) -> Result<(String, Benchmark)> {
     Ok((text, bench))
 }
 
-/// [`report`], the benchmark's relative paths starting from `base`.
-fn report_from(dir: &Path, out: &Path, base: Option<&Path>) -> Result<String> {
-    let (text, bench) = read_benchmark(dir)?;
+/// [`report`] of `dir`, whose benchmark file holds `text` (parsed: `bench`), the benchmark's
+/// relative paths starting from `base`.
+fn report_from(dir: &Path, out: &Path, text: &str, bench: &Benchmark, base: Option<&Path>) -> Result<String> {
     let grids = bench.grids()?;
     let mut cells = Vec::new();
     let cells_dir = dir.join("cells");
@@ -863,20 +863,11 @@ fn report_from(dir: &Path, out: &Path, base: Option<&Path>) -> Result<String> {
     let other_budget = before - cells.len();
     // A cell whose hash the benchmark's current recipes, configs and binary no longer give was
     // made under another of them (a config edited since): not this benchmark's, so left out.
-    let mut stale = Vec::new();
-    let unchecked = match current_cells(&bench, dir, base) {
-        Ok(current) => {
-            cells.retain(|c| {
-                let keep = c.submitted || current.contains(&c.cell);
-                if !keep {
-                    stale.push(c.cell.clone());
-                }
-                keep
-            });
-            None
-        }
-        Err(e) => Some(e.to_string()),
-    };
+    let (mut stale, mut unchecked) = (Vec::new(), None);
+    match current_cells(bench, dir, base) {
+        Ok(current) => (cells, stale) = cells.into_iter().partition(|c| c.submitted || current.contains(&c.cell)),
+        Err(e) => unchecked = Some(e.to_string()),
+    }
     check_one_cell_per_seed(&cells_dir, &cells)?;
     let refs = ReferenceScores::embedded()?;
     std::fs::create_dir_all(out).map_err(|e| Error::Write { path: out.display().to_string(), source: e })?;
@@ -912,7 +903,7 @@ fn report_from(dir: &Path, out: &Path, base: Option<&Path>) -> Result<String> {
     if other_budget > 0 {
         said.push(format!("{other_budget} cells trained for another budget than their track's `steps` left out"));
     }
-    if let Some(first) = stale.first() {
+    if let Some(first) = stale.first().map(|c| &c.cell) {
         said.push(format!(
             "{} cells made under another recipe, config or binary than the benchmark's current ones left out ({first}{}; `offsafe bench --list-cells` names the current cells)",
             stale.len(),
